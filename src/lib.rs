@@ -1,1 +1,15 @@
+//! wamachine: a training-free stateful inference runtime for World Action Models.
+//!
+//! This facade re-exports the workspace crates:
+//! - [`core`]: checkpoint loading, the layer-split DiT contract, shared DiT blocks, goldens;
+//! - [`solver`]: the samplers (RES multistep, flow-matching Euler) with the state as a value;
+//! - [`cosmos`], [`fastwam`], [`motus`]: the three architectures;
+//! - [`stateful`]: Trajectory Remapping, Observation Rebinding, Residual Rescaling.
+pub use wamachine_core as core;
+pub use wamachine_cosmos as cosmos;
+pub use wamachine_fastwam as fastwam;
+pub use wamachine_motus as motus;
+pub use wamachine_solver as solver;
+pub use wamachine_stateful as stateful;
 
+pub mod cli;

@@ -1,3 +1,18 @@
 //! wamachine-core: checkpoint loading, the layer-split DiT contract and the DiT building blocks
 //! shared by more than one model.
+//!
+//! - [`checkpoint`]: safetensors / torch-pickle loading, key mapping, strict VarBuilder backends.
+//! - [`split`], [`hidden`], [`dit`]: the layer-split contract (`embed`, `blocks(h, a..b)`,
+//!   `output`) and the per-stream hidden state Residual Rescaling works on.
+//! - [`nn`]: norms, activations, AdaLN modulation, timestep sinusoid, RoPE, attention, patchify.
+//! - [`golden`]: comparison of computed tensors with the official-code golden vectors.
 pub mod checkpoint;
+pub mod dit;
+pub mod golden;
+pub mod hidden;
+pub mod nn;
+pub mod split;
+
+pub use dit::SplitDit;
+pub use hidden::{Hidden, Stream};
+pub use split::{LayerSplit, Segment};

@@ -1,0 +1,454 @@
+//! The Motus architecture configuration (spec §2): one [`Config`] of the three experts plus the
+//! sizes of the Qwen3-VL whose weights share the checkpoint.
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::vlm::{VlmConfig, VlmTextConfig, VlmVisionConfig};
+
+/// A configuration value outside its domain, or a config file that cannot be read.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A field has a value the architecture does not allow.
+    #[error("invalid config: `{field}` = {value}, expected {expected}")]
+    Invalid { field: String, value: String, expected: String },
+    /// A golden `config.json` lacks a field or holds one of the wrong type.
+    #[error("config.json: `{path}`: {reason}")]
+    Json { path: String, reason: String },
+    /// A model file (`models/motus.toml`) cannot be parsed.
+    #[error("model file: {0}")]
+    Toml(String),
+}
+
+fn invalid(field: &str, value: impl ToString, expected: impl ToString) -> ConfigError {
+    ConfigError::Invalid { field: field.to_string(), value: value.to_string(), expected: expected.to_string() }
+}
+
+/// The video expert: the Wan2.2-TI2V DiT (spec §2.1). It owns the joint-attention head space
+/// `num_heads × (dim / num_heads)` that the other two experts project into.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VideoConfig {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_heads: usize,
+    pub num_layers: usize,
+    /// Latent channels of the input (`in_dim`) and of the velocity (`out_dim`).
+    pub in_dim: usize,
+    pub out_dim: usize,
+    /// Patch `(t, h, w)` of the Conv3d patch embedding (stride = kernel).
+    pub patch_size: [usize; 3],
+    /// Width of the timestep sinusoid (§4.1).
+    pub freq_dim: usize,
+    /// umT5 width and the padded context length (§4.4).
+    pub text_dim: usize,
+    pub text_len: usize,
+    pub eps: f64,
+}
+
+/// The action expert (spec §2.2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionConfig {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_layers: usize,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// Actions per chunk (the official `chunk_size` field is this + 1 for the state token).
+    pub num_actions: usize,
+    pub num_registers: usize,
+    /// Width of the timestep sinusoid of its own time embedding (§4.1).
+    pub freq_dim: usize,
+    pub eps: f64,
+}
+
+impl ActionConfig {
+    /// Tokens of the action stream: state, actions, registers (§3).
+    pub fn num_tokens(&self) -> usize {
+        1 + self.num_actions + self.num_registers
+    }
+
+    /// Rows of the positional buffer `input_encoder.pos_embedding` (one more than the tokens).
+    pub fn pos_len(&self) -> usize {
+        self.num_tokens() + 1
+    }
+}
+
+/// The understanding expert (spec §2.3).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UndConfig {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_layers: usize,
+    /// Width of the VLM hidden state the adapter reads.
+    pub vlm_dim: usize,
+    pub eps: f64,
+}
+
+/// The whole Motus network: three experts in `num_layers` coupled layer groups, plus the
+/// VLM sizes (its weights are in the checkpoint, owned by the VLM component).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub video: VideoConfig,
+    pub action: ActionConfig,
+    pub und: UndConfig,
+    pub vlm: VlmConfig,
+}
+
+impl Config {
+    /// The RoboTwin 2.0 deployment (`motus-robotics/Motus_robotwin2`, spec §2).
+    pub fn robotwin2() -> Self {
+        Self {
+            video: VideoConfig {
+                dim: 3072,
+                ffn_dim: 14336,
+                num_heads: 24,
+                num_layers: 30,
+                in_dim: 48,
+                out_dim: 48,
+                patch_size: [1, 2, 2],
+                freq_dim: 256,
+                text_dim: 4096,
+                text_len: 512,
+                eps: 1e-6,
+            },
+            action: ActionConfig {
+                dim: 1024,
+                ffn_dim: 4096,
+                num_layers: 30,
+                state_dim: 14,
+                action_dim: 14,
+                num_actions: 16,
+                num_registers: 4,
+                freq_dim: 256,
+                eps: 1e-6,
+            },
+            und: UndConfig { dim: 512, ffn_dim: 2048, num_layers: 30, vlm_dim: 2048, eps: 1e-5 },
+            vlm: VlmConfig::qwen3_vl_2b(),
+        }
+    }
+
+    /// Coupled layer groups (= layers of every expert).
+    pub fn num_layers(&self) -> usize {
+        self.video.num_layers
+    }
+
+    /// Heads of the joint attention (the video expert's).
+    pub fn num_heads(&self) -> usize {
+        self.video.num_heads
+    }
+
+    /// Channels per head of the joint attention.
+    pub fn head_dim(&self) -> usize {
+        self.video.dim / self.video.num_heads
+    }
+
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let v = &self.video;
+        let positive = [
+            ("video.dim", v.dim),
+            ("video.ffn_dim", v.ffn_dim),
+            ("video.num_heads", v.num_heads),
+            ("video.num_layers", v.num_layers),
+            ("video.in_dim", v.in_dim),
+            ("video.out_dim", v.out_dim),
+            ("video.patch_size[0]", v.patch_size[0]),
+            ("video.patch_size[1]", v.patch_size[1]),
+            ("video.patch_size[2]", v.patch_size[2]),
+            ("video.freq_dim", v.freq_dim),
+            ("video.text_dim", v.text_dim),
+            ("video.text_len", v.text_len),
+            ("action.dim", self.action.dim),
+            ("action.ffn_dim", self.action.ffn_dim),
+            ("action.state_dim", self.action.state_dim),
+            ("action.action_dim", self.action.action_dim),
+            ("action.num_actions", self.action.num_actions),
+            ("action.freq_dim", self.action.freq_dim),
+            ("und.dim", self.und.dim),
+            ("und.ffn_dim", self.und.ffn_dim),
+            ("und.vlm_dim", self.und.vlm_dim),
+        ];
+        for (field, value) in positive {
+            if value == 0 {
+                return Err(invalid(field, value, "a positive integer"));
+            }
+        }
+        if !v.dim.is_multiple_of(v.num_heads) {
+            return Err(invalid("video.num_heads", v.num_heads, format!("a divisor of video.dim = {}", v.dim)));
+        }
+        if self.head_dim() % 2 == 1 {
+            return Err(invalid("video.dim", v.dim, "an even head dim (dim / num_heads) for the RoPE pairs"));
+        }
+        for (field, freq) in [("video.freq_dim", v.freq_dim), ("action.freq_dim", self.action.freq_dim)] {
+            if freq % 2 == 1 {
+                return Err(invalid(field, freq, "an even number ([cos | sin] halves)"));
+            }
+        }
+        for (field, layers) in [("action.num_layers", self.action.num_layers), ("und.num_layers", self.und.num_layers)]
+        {
+            if layers != v.num_layers {
+                return Err(invalid(
+                    field,
+                    layers,
+                    format!("video.num_layers = {} (one block per coupled group)", v.num_layers),
+                ));
+            }
+        }
+        for (field, eps) in [("video.eps", v.eps), ("action.eps", self.action.eps), ("und.eps", self.und.eps)] {
+            if !(eps.is_finite() && eps > 0.0) {
+                return Err(invalid(field, eps, "a finite value > 0"));
+            }
+        }
+        self.vlm.validate()?;
+        if self.und.vlm_dim != self.vlm.text.hidden_size {
+            return Err(invalid(
+                "und.vlm_dim",
+                self.und.vlm_dim,
+                format!("vlm.text.hidden_size = {}", self.vlm.text.hidden_size),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parses the `[model]` table of a model file (`models/motus.toml`) and validates it.
+    pub fn from_model_file(text: &str) -> Result<Self, ConfigError> {
+        let file: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
+        let model = file.get("model").cloned().ok_or_else(|| ConfigError::Toml("no [model] table".into()))?;
+        let cfg: Config = model.try_into().map_err(|e: toml::de::Error| ConfigError::Toml(format!("[model]: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Builds the config of a golden `config.json` (official constructor arguments: the Wan
+    /// `wan_config_json`, `ActionExpertConfig`, `UndExpertConfig`, `qwen3vl_config_json`), for
+    /// any size of the architecture, and validates it.
+    pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
+        let wan = Json::at(json, "wan_config_json")?;
+        let defaults = json.get("wan_defaults_not_in_config_json");
+        let patch_size = match defaults.and_then(|d| d.get("patch_size")) {
+            Some(p) => {
+                let j = Json { value: p, path: "wan_defaults_not_in_config_json.patch_size".into() };
+                let dims = j.usize_list()?;
+                <[usize; 3]>::try_from(dims.as_slice()).map_err(|_| j.error("expected 3 numbers"))?
+            }
+            None => [1, 2, 2], // Wan's default
+        };
+        if let Some(d) = defaults {
+            let d = Json { value: d, path: "wan_defaults_not_in_config_json".into() };
+            for flag in ["qk_norm", "cross_attn_norm"] {
+                if d.value.get(flag).is_some() && !d.field(flag)?.bool()? {
+                    return Err(d.field(flag)?.error("Motus uses true"));
+                }
+            }
+            if d.value.get("window_size").is_some() {
+                let w = d.field("window_size")?;
+                let values = w.value.as_array().map(|a| a.iter().filter_map(Value::as_i64).collect::<Vec<_>>());
+                if values.as_deref() != Some(&[-1, -1]) {
+                    return Err(w.error("only global attention [-1, -1] is supported"));
+                }
+            }
+        }
+        let video = VideoConfig {
+            dim: wan.field("dim")?.usize()?,
+            ffn_dim: wan.field("ffn_dim")?.usize()?,
+            num_heads: wan.field("num_heads")?.usize()?,
+            num_layers: wan.field("num_layers")?.usize()?,
+            in_dim: wan.field("in_dim")?.usize()?,
+            out_dim: wan.field("out_dim")?.usize()?,
+            patch_size,
+            freq_dim: wan.field("freq_dim")?.usize()?,
+            text_dim: wan.field("text_dim")?.usize()?,
+            text_len: wan.field("text_len")?.usize()?,
+            eps: wan.field("eps")?.f64()?,
+        };
+        let act = Json::at(json, "ActionExpertConfig")?;
+        if act.value.get("causal").is_some() && act.field("causal")?.bool()? {
+            return Err(act.field("causal")?.error("Motus's action expert is not causal"));
+        }
+        let chunk = act.field("chunk_size")?;
+        let chunk_size = chunk.usize()?;
+        if chunk_size < 2 {
+            return Err(chunk.error("expected the state token plus at least one action"));
+        }
+        let action = ActionConfig {
+            dim: act.field("dim")?.usize()?,
+            ffn_dim: act.field("ffn_dim")?.usize()?,
+            num_layers: act.field("num_layers")?.usize()?,
+            state_dim: act.field("state_dim")?.usize()?,
+            action_dim: act.field("action_dim")?.usize()?,
+            num_actions: chunk_size - 1,
+            num_registers: act.field("num_registers")?.usize()?,
+            freq_dim: if act.value.get("freq_dim").is_some() { act.field("freq_dim")?.usize()? } else { 256 },
+            eps: act.field("eps")?.f64()?,
+        };
+        if act.value.get("video_feature_dim").is_some() {
+            let f = act.field("video_feature_dim")?;
+            if f.usize()? != video.dim {
+                return Err(f.error(&format!("expected the video width {}", video.dim)));
+            }
+        }
+        let und_json = Json::at(json, "UndExpertConfig")?;
+        if und_json.value.get("vlm_projector_type").is_some() {
+            let p = und_json.field("vlm_projector_type")?;
+            if p.value.as_str() != Some("mlp3x_silu") {
+                return Err(p.error("only \"mlp3x_silu\" is supported"));
+            }
+        }
+        let und = UndConfig {
+            dim: und_json.field("dim")?.usize()?,
+            ffn_dim: und_json.field("ffn_dim")?.usize()?,
+            num_layers: und_json.field("num_layers")?.usize()?,
+            vlm_dim: und_json.field("vlm_input_dim")?.usize()?,
+            eps: und_json.field("eps")?.f64()?,
+        };
+        let vlm = vlm_from_json(&Json::at(json, "qwen3vl_config_json")?)?;
+        let cfg = Self { video, action, und, vlm };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+fn vlm_from_json(q: &Json) -> Result<VlmConfig, ConfigError> {
+    let t = q.field("text_config")?;
+    let v = q.field("vision_config")?;
+    let tie = if t.value.get("tie_word_embeddings").is_some() {
+        t.field("tie_word_embeddings")?.bool()?
+    } else {
+        q.field("tie_word_embeddings")?.bool()?
+    };
+    Ok(VlmConfig {
+        text: VlmTextConfig {
+            hidden_size: t.field("hidden_size")?.usize()?,
+            num_layers: t.field("num_hidden_layers")?.usize()?,
+            num_heads: t.field("num_attention_heads")?.usize()?,
+            num_kv_heads: t.field("num_key_value_heads")?.usize()?,
+            head_dim: t.field("head_dim")?.usize()?,
+            intermediate_size: t.field("intermediate_size")?.usize()?,
+            vocab_size: t.field("vocab_size")?.usize()?,
+            attention_bias: t.field("attention_bias")?.bool()?,
+            tie_word_embeddings: tie,
+        },
+        vision: VlmVisionConfig {
+            depth: v.field("depth")?.usize()?,
+            hidden_size: v.field("hidden_size")?.usize()?,
+            intermediate_size: v.field("intermediate_size")?.usize()?,
+            in_channels: v.field("in_channels")?.usize()?,
+            patch_size: v.field("patch_size")?.usize()?,
+            temporal_patch_size: v.field("temporal_patch_size")?.usize()?,
+            num_position_embeddings: v.field("num_position_embeddings")?.usize()?,
+            out_hidden_size: v.field("out_hidden_size")?.usize()?,
+            spatial_merge_size: v.field("spatial_merge_size")?.usize()?,
+            deepstack_visual_indexes: v.field("deepstack_visual_indexes")?.usize_list()?,
+        },
+    })
+}
+
+/// A JSON value with its path, for errors that name the field.
+struct Json<'a> {
+    value: &'a Value,
+    path: String,
+}
+
+impl<'a> Json<'a> {
+    fn at(root: &'a Value, key: &str) -> Result<Self, ConfigError> {
+        Json { value: root, path: String::new() }.field(key)
+    }
+
+    fn field(&self, key: &str) -> Result<Json<'a>, ConfigError> {
+        let path = if self.path.is_empty() { key.to_string() } else { format!("{}.{key}", self.path) };
+        match self.value.get(key) {
+            Some(value) => Ok(Json { value, path }),
+            None => Err(ConfigError::Json { path, reason: "missing".into() }),
+        }
+    }
+
+    fn error(&self, reason: &str) -> ConfigError {
+        ConfigError::Json { path: self.path.clone(), reason: format!("{reason} (found {})", self.value) }
+    }
+
+    fn usize(&self) -> Result<usize, ConfigError> {
+        self.value.as_u64().map(|v| v as usize).ok_or_else(|| self.error("expected a non-negative integer"))
+    }
+
+    fn f64(&self) -> Result<f64, ConfigError> {
+        self.value.as_f64().ok_or_else(|| self.error("expected a number"))
+    }
+
+    fn bool(&self) -> Result<bool, ConfigError> {
+        self.value.as_bool().ok_or_else(|| self.error("expected true or false"))
+    }
+
+    fn usize_list(&self) -> Result<Vec<usize>, ConfigError> {
+        let list = self.value.as_array().ok_or_else(|| self.error("expected a list of integers"))?;
+        list.iter()
+            .map(|v| v.as_u64().map(|v| v as usize).ok_or_else(|| self.error("expected a list of integers")))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn full_size_is_valid_and_derives_head_space() {
+        let cfg = Config::robotwin2();
+        cfg.validate().unwrap();
+        assert_eq!((cfg.num_layers(), cfg.num_heads(), cfg.head_dim()), (30, 24, 128));
+        assert_eq!(cfg.action.num_tokens(), 21);
+        assert_eq!(cfg.action.pos_len(), 22);
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let field = |cfg: Config| match cfg.validate() {
+            Err(ConfigError::Invalid { field, .. }) => field,
+            other => panic!("expected an invalid field, got {other:?}"),
+        };
+        let mut c = Config::robotwin2();
+        c.video.num_heads = 25;
+        assert_eq!(field(c), "video.num_heads");
+        let mut c = Config::robotwin2();
+        c.action.num_layers = 29;
+        assert_eq!(field(c), "action.num_layers");
+        let mut c = Config::robotwin2();
+        c.und.eps = 0.0;
+        assert_eq!(field(c), "und.eps");
+        let mut c = Config::robotwin2();
+        c.und.vlm_dim = 1024;
+        assert_eq!(field(c), "und.vlm_dim");
+        let mut c = Config::robotwin2();
+        c.video.dim = 24 * 3;
+        assert_eq!(field(c), "video.dim");
+        let mut c = Config::robotwin2();
+        c.vlm.vision.deepstack_visual_indexes = vec![5, 30];
+        assert_eq!(field(c), "vlm.vision.deepstack_visual_indexes");
+    }
+
+    #[test]
+    fn json_roundtrip() {
+        let cfg = Config::robotwin2();
+        let text = serde_json::to_string(&cfg).unwrap();
+        assert_eq!(serde_json::from_str::<Config>(&text).unwrap(), cfg);
+        let bad = text.replace("\"num_registers\"", "\"registers\"");
+        assert!(serde_json::from_str::<Config>(&bad).unwrap_err().to_string().contains("registers"));
+    }
+
+    #[test]
+    fn golden_json_errors_name_the_path() {
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/golden/motus/config.json"))
+                .unwrap();
+        let mut json: Value = serde_json::from_str(&text).unwrap();
+        json["ActionExpertConfig"]["num_registers"] = Value::from("four");
+        let err = Config::from_golden_json(&json).unwrap_err();
+        assert!(matches!(&err, ConfigError::Json { path, .. } if path == "ActionExpertConfig.num_registers"), "{err}");
+        json["ActionExpertConfig"].as_object_mut().unwrap().remove("num_registers");
+        let err = Config::from_golden_json(&json).unwrap_err();
+        assert_eq!(err.to_string(), "config.json: `ActionExpertConfig.num_registers`: missing");
+    }
+}

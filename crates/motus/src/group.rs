@@ -1,0 +1,121 @@
+//! Coupled layer group l = video block l + action block l + und block l (spec §5): one joint
+//! self-attention over [video; action; und], video-only cross-attention, per-expert FFNs.
+//!
+//! Stream dtypes: video and action residual streams are f32 (in the official bf16 run they become
+//! f32 at the first gated add); the und stream keeps the model dtype. Sub-layer inputs are cast
+//! to the weight dtype by the linear layers.
+
+use candle_core::{Module, Result, Tensor};
+use wamachine_core::nn::{attention, gated_add, layer_norm, merge_heads, modulate};
+
+use crate::action_expert::ActionBlock;
+use crate::condition::Condition;
+use crate::model::StepContext;
+use crate::nn::modulation6;
+use crate::und_expert::UndBlock;
+use crate::wan_model::WanBlock;
+
+/// A point inside a coupled group whose tensor a [`Tap`] may observe.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Probe {
+    /// Joint q / k / v `[B, heads, L_v+L_a+L_u, d]` (video RoPE applied), step 3.
+    JointQ,
+    JointK,
+    JointV,
+    /// Joint attention output before the per-stream output projections, step 3.
+    JointOut,
+    /// Streams after the joint-attention residual, step 4.
+    VideoPostAttn,
+    ActionPostAttn,
+    UndPostAttn,
+    /// Cross-attention q `[B, heads, L_v, d]` and output before `cross_attn.o`, step 5.
+    CrossQ,
+    CrossOut,
+    /// Video stream after the cross-attention residual, step 5.
+    VideoPostCross,
+}
+
+/// Observer of intermediate tensors (golden checks, debugging); `()` observes nothing.
+pub trait Tap {
+    fn record(&mut self, group: usize, probe: Probe, tensor: &Tensor) -> Result<()>;
+}
+
+impl Tap for () {
+    fn record(&mut self, _: usize, _: Probe, _: &Tensor) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// The three stream states `(h_v, h_a, h_u)` between groups.
+pub(crate) struct Streams {
+    pub(crate) video: Tensor,
+    pub(crate) action: Tensor,
+    pub(crate) und: Tensor,
+}
+
+/// One coupled layer group: views of the three experts' blocks of one index.
+pub(crate) struct CoupledGroup<'a> {
+    pub(crate) index: usize,
+    pub(crate) video: &'a WanBlock,
+    pub(crate) action: &'a ActionBlock,
+    pub(crate) und: &'a UndBlock,
+    /// LayerNorm eps of the video, action and und experts.
+    pub(crate) eps: [f64; 3],
+}
+
+impl CoupledGroup<'_> {
+    /// `h^l → h^{l+1}` (spec §5 steps 1–6).
+    pub(crate) fn forward(
+        &self,
+        h: Streams,
+        ctx: &StepContext,
+        cond: &Condition,
+        tap: &mut dyn Tap,
+    ) -> Result<Streams> {
+        let l = self.index;
+        let [eps_v, eps_a, eps_u] = self.eps;
+        let mv = modulation6(&self.video.modulation, ctx.video())?;
+        let ma = modulation6(&self.action.modulation, ctx.action())?;
+        // spec §5 step 1 (pre-norms)
+        let xv = modulate(&layer_norm(&h.video, eps_v)?, &mv[0], &mv[1])?;
+        let xa = modulate(&layer_norm(&h.action, eps_a)?, &ma[0], &ma[1])?;
+        let xu = layer_norm(&h.und, eps_u)?;
+        // spec §5 step 2 (per-stream q/k/v in the shared head space)
+        let (qv, kv, vv) = self.video.self_attn.qkv(&xv, cond.rope())?;
+        let (qa, ka, va) = self.action.attn.qkv(&xa)?;
+        let (qu, ku, vu) = self.und.attn.qkv(&xu)?;
+        let dtype = qv.dtype();
+        let join = |v: &Tensor, a: &Tensor, u: &Tensor| Tensor::cat(&[v, &a.to_dtype(dtype)?, &u.to_dtype(dtype)?], 2);
+        let (q, k, v) = (join(&qv, &qa, &qu)?, join(&kv, &ka, &ku)?, join(&vv, &va, &vu)?);
+        tap.record(l, Probe::JointQ, &q)?;
+        tap.record(l, Probe::JointK, &k)?;
+        tap.record(l, Probe::JointV, &v)?;
+        // spec §5 step 3 (joint attention, no mask)
+        let o = attention(&q, &k, &v, None, 1.0 / (q.dim(3)? as f64).sqrt())?;
+        tap.record(l, Probe::JointOut, &o)?;
+        let (lv, la, lu) = (qv.dim(2)?, qa.dim(2)?, qu.dim(2)?);
+        let ov = merge_heads(&o.narrow(2, 0, lv)?)?;
+        let oa = merge_heads(&o.narrow(2, lv, la)?)?;
+        let ou = merge_heads(&o.narrow(2, lv + la, lu)?)?;
+        // spec §5 step 4 (attention residuals; und has no gate)
+        let video = gated_add(&h.video, &mv[2], &self.video.self_attn.o.forward(&ov)?.to_dtype(h.video.dtype())?)?;
+        let action = gated_add(&h.action, &ma[2], &self.action.attn.o.forward(&oa)?.to_dtype(h.action.dtype())?)?;
+        let und = (&h.und + self.und.attn.o.forward(&ou)?.to_dtype(h.und.dtype())?)?;
+        tap.record(l, Probe::VideoPostAttn, &video)?;
+        tap.record(l, Probe::ActionPostAttn, &action)?;
+        tap.record(l, Probe::UndPostAttn, &und)?;
+        // spec §5 step 5 (video cross-attention to the cached text K/V)
+        let y = self.video.norm3.forward(&video)?;
+        let cross = self.video.cross_attn.forward(&y, cond.text().cross_kv(l)?, l, tap)?;
+        let video = (&video + cross.to_dtype(video.dtype())?)?;
+        tap.record(l, Probe::VideoPostCross, &video)?;
+        // spec §5 step 6 (FFNs)
+        let fv = self.video.ffn.forward(&modulate(&layer_norm(&video, eps_v)?, &mv[3], &mv[4])?)?;
+        let video = gated_add(&video, &mv[5], &fv.to_dtype(video.dtype())?)?;
+        let fa = self.action.ffn.forward(&modulate(&layer_norm(&action, eps_a)?, &ma[3], &ma[4])?)?;
+        let action = gated_add(&action, &ma[5], &fa.to_dtype(action.dtype())?)?;
+        let fu = self.und.ffn.forward(&layer_norm(&und, eps_u)?)?;
+        let und = (&und + fu.to_dtype(und.dtype())?)?;
+        Ok(Streams { video, action, und })
+    }
+}

@@ -1,0 +1,284 @@
+//! The VLM side of Motus: the interface a Qwen3-VL implementation provides (spec §2.4, §7 step 3)
+//! and the `vlm_model.*` part of the checkpoint, which that component owns.
+//!
+//! The denoiser only consumes the VLM's last hidden state (after its final RMSNorm), once per
+//! replan: [`VlmFeatures`] → `und_expert.vlm_adapter` → `h_u^0` (cached in the
+//! [`Condition`](crate::Condition)). The official loop recomputes it 11 times per replan with the
+//! same result; computing it once is exact.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+use wamachine_core::checkpoint::{Checkpoint, CheckpointError};
+
+use crate::config::ConfigError;
+
+/// Prefix of the VLM's keys in the canonical Motus state dict.
+pub const VLM_PREFIX: &str = "vlm_model.";
+
+/// The Qwen3-VL processor output for one (instruction, image) prompt (a user turn of
+/// `[text, image]`, no generation prompt; spec §3).
+#[derive(Clone, Debug)]
+pub struct VlmPrompt {
+    /// Token ids `[1, L_u]` (i64) with image-pad tokens at the image positions.
+    pub input_ids: Tensor,
+    /// `[1, L_u]` (i64, all ones for one prompt).
+    pub attention_mask: Tensor,
+    /// Flattened patches `[n_patches, channels · temporal_patch · patch²]`.
+    pub pixel_values: Tensor,
+    /// `[n_images, 3]` (i64): (t, h, w) patch grid of each image.
+    pub image_grid_thw: Tensor,
+}
+
+/// A vision-language model whose last hidden state feeds the und expert: the interface the
+/// Rust Qwen3-VL implements. It reads its weights under [`VLM_PREFIX`] of the Motus checkpoint
+/// ([`VlmConfig::keys`] lists them).
+pub trait VisionLanguageEncoder {
+    /// `hidden_states[-1]` of the language model (= the output of its final RMSNorm).
+    fn encode(&self, prompt: &VlmPrompt) -> Result<VlmFeatures>;
+}
+
+/// The VLM's last hidden state `[B, L_u, hidden]` (spec §2.4).
+#[derive(Clone, Debug)]
+pub struct VlmFeatures {
+    last_hidden: Tensor,
+}
+
+impl VlmFeatures {
+    /// Wraps `hidden_states[-1]` `[B, L_u, hidden]`.
+    pub fn new(last_hidden: Tensor) -> Result<Self> {
+        if last_hidden.rank() != 3 {
+            candle_core::bail!("VLM last hidden state must be [B, L_u, hidden], got {:?}", last_hidden.dims());
+        }
+        Ok(Self { last_hidden })
+    }
+
+    pub fn last_hidden(&self) -> &Tensor {
+        &self.last_hidden
+    }
+}
+
+/// Qwen3-VL language model sizes (the stock Hugging Face `text_config`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmTextConfig {
+    pub hidden_size: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    pub intermediate_size: usize,
+    pub vocab_size: usize,
+    pub attention_bias: bool,
+    /// `lm_head.weight` is `embed_tokens.weight` (then the file's `lm_head` is an alias).
+    pub tie_word_embeddings: bool,
+}
+
+/// Qwen3-VL vision tower sizes (`vision_config`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmVisionConfig {
+    pub depth: usize,
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub in_channels: usize,
+    pub patch_size: usize,
+    pub temporal_patch_size: usize,
+    pub num_position_embeddings: usize,
+    pub out_hidden_size: usize,
+    pub spatial_merge_size: usize,
+    /// Vision blocks after which a DeepStack merger taps the features.
+    pub deepstack_visual_indexes: Vec<usize>,
+}
+
+/// The Qwen3-VL whose weights ship inside the Motus checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmConfig {
+    pub text: VlmTextConfig,
+    pub vision: VlmVisionConfig,
+}
+
+impl VlmConfig {
+    /// Qwen3-VL-2B-Instruct (spec §2.4): 2,127,532,032 parameters.
+    pub fn qwen3_vl_2b() -> Self {
+        Self {
+            text: VlmTextConfig {
+                hidden_size: 2048,
+                num_layers: 28,
+                num_heads: 16,
+                num_kv_heads: 8,
+                head_dim: 128,
+                intermediate_size: 6144,
+                vocab_size: 151936,
+                attention_bias: false,
+                tie_word_embeddings: true,
+            },
+            vision: VlmVisionConfig {
+                depth: 24,
+                hidden_size: 1024,
+                intermediate_size: 4096,
+                in_channels: 3,
+                patch_size: 16,
+                temporal_patch_size: 2,
+                num_position_embeddings: 2304,
+                out_hidden_size: 2048,
+                spatial_merge_size: 2,
+                deepstack_visual_indexes: vec![5, 11, 17],
+            },
+        }
+    }
+
+    /// Checks the sizes; the error names the first bad field.
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        let (t, v) = (&self.text, &self.vision);
+        let positive = [
+            ("vlm.text.hidden_size", t.hidden_size),
+            ("vlm.text.num_layers", t.num_layers),
+            ("vlm.text.num_heads", t.num_heads),
+            ("vlm.text.num_kv_heads", t.num_kv_heads),
+            ("vlm.text.head_dim", t.head_dim),
+            ("vlm.text.intermediate_size", t.intermediate_size),
+            ("vlm.text.vocab_size", t.vocab_size),
+            ("vlm.vision.depth", v.depth),
+            ("vlm.vision.hidden_size", v.hidden_size),
+            ("vlm.vision.intermediate_size", v.intermediate_size),
+            ("vlm.vision.in_channels", v.in_channels),
+            ("vlm.vision.patch_size", v.patch_size),
+            ("vlm.vision.temporal_patch_size", v.temporal_patch_size),
+            ("vlm.vision.num_position_embeddings", v.num_position_embeddings),
+            ("vlm.vision.out_hidden_size", v.out_hidden_size),
+            ("vlm.vision.spatial_merge_size", v.spatial_merge_size),
+        ];
+        for (field, value) in positive {
+            if value == 0 {
+                return Err(ConfigError::Invalid {
+                    field: field.into(),
+                    value: "0".into(),
+                    expected: "a positive integer".into(),
+                });
+            }
+        }
+        if let Some(bad) = v.deepstack_visual_indexes.iter().find(|&&i| i >= v.depth) {
+            return Err(ConfigError::Invalid {
+                field: "vlm.vision.deepstack_visual_indexes".into(),
+                value: bad.to_string(),
+                expected: format!("vision block indices below vlm.vision.depth = {}", v.depth),
+            });
+        }
+        Ok(())
+    }
+
+    /// Every key (with [`VLM_PREFIX`]) and shape of the VLM weights in the canonical state dict.
+    /// The tied `lm_head.weight` is not a key of its own (the file's copy is an alias).
+    pub fn keys(&self) -> BTreeMap<String, Vec<usize>> {
+        let (t, v) = (&self.text, &self.vision);
+        let mut keys = BTreeMap::new();
+        let mut add = |name: String, shape: Vec<usize>| {
+            keys.insert(format!("{VLM_PREFIX}{name}"), shape);
+        };
+        let vis = "model.visual";
+        let (vh, vi) = (v.hidden_size, v.intermediate_size);
+        let merged = vh * v.spatial_merge_size * v.spatial_merge_size;
+        add(
+            format!("{vis}.patch_embed.proj.weight"),
+            vec![vh, v.in_channels, v.temporal_patch_size, v.patch_size, v.patch_size],
+        );
+        add(format!("{vis}.patch_embed.proj.bias"), vec![vh]);
+        add(format!("{vis}.pos_embed.weight"), vec![v.num_position_embeddings, vh]);
+        for l in 0..v.depth {
+            let b = format!("{vis}.blocks.{l}");
+            for norm in ["norm1", "norm2"] {
+                add(format!("{b}.{norm}.weight"), vec![vh]);
+                add(format!("{b}.{norm}.bias"), vec![vh]);
+            }
+            add(format!("{b}.attn.qkv.weight"), vec![3 * vh, vh]);
+            add(format!("{b}.attn.qkv.bias"), vec![3 * vh]);
+            add(format!("{b}.attn.proj.weight"), vec![vh, vh]);
+            add(format!("{b}.attn.proj.bias"), vec![vh]);
+            add(format!("{b}.mlp.linear_fc1.weight"), vec![vi, vh]);
+            add(format!("{b}.mlp.linear_fc1.bias"), vec![vi]);
+            add(format!("{b}.mlp.linear_fc2.weight"), vec![vh, vi]);
+            add(format!("{b}.mlp.linear_fc2.bias"), vec![vh]);
+        }
+        // the final merger normalizes before the 2×2 shuffle, the DeepStack mergers after it
+        let mergers = std::iter::once((format!("{vis}.merger"), vh))
+            .chain((0..v.deepstack_visual_indexes.len()).map(|i| (format!("{vis}.deepstack_merger_list.{i}"), merged)));
+        for (m, norm) in mergers {
+            add(format!("{m}.norm.weight"), vec![norm]);
+            add(format!("{m}.norm.bias"), vec![norm]);
+            add(format!("{m}.linear_fc1.weight"), vec![merged, merged]);
+            add(format!("{m}.linear_fc1.bias"), vec![merged]);
+            add(format!("{m}.linear_fc2.weight"), vec![v.out_hidden_size, merged]);
+            add(format!("{m}.linear_fc2.bias"), vec![v.out_hidden_size]);
+        }
+        let lm = "model.language_model";
+        let (h, q, kv) = (t.hidden_size, t.num_heads * t.head_dim, t.num_kv_heads * t.head_dim);
+        add(format!("{lm}.embed_tokens.weight"), vec![t.vocab_size, h]);
+        for l in 0..t.num_layers {
+            let b = format!("{lm}.layers.{l}");
+            for (proj, out, inp) in [("q_proj", q, h), ("k_proj", kv, h), ("v_proj", kv, h), ("o_proj", h, q)] {
+                add(format!("{b}.self_attn.{proj}.weight"), vec![out, inp]);
+                if t.attention_bias {
+                    add(format!("{b}.self_attn.{proj}.bias"), vec![out]);
+                }
+            }
+            add(format!("{b}.self_attn.q_norm.weight"), vec![t.head_dim]);
+            add(format!("{b}.self_attn.k_norm.weight"), vec![t.head_dim]);
+            add(format!("{b}.mlp.gate_proj.weight"), vec![t.intermediate_size, h]);
+            add(format!("{b}.mlp.up_proj.weight"), vec![t.intermediate_size, h]);
+            add(format!("{b}.mlp.down_proj.weight"), vec![h, t.intermediate_size]);
+            add(format!("{b}.input_layernorm.weight"), vec![h]);
+            add(format!("{b}.post_attention_layernorm.weight"), vec![h]);
+        }
+        add(format!("{lm}.norm.weight"), vec![h]);
+        if !t.tie_word_embeddings {
+            add("lm_head.weight".into(), vec![t.vocab_size, h]);
+        }
+        keys
+    }
+
+    /// Parameters of the VLM (elements over [`Self::keys`]).
+    pub fn param_count(&self) -> usize {
+        self.keys().values().map(|s| s.iter().product::<usize>()).sum()
+    }
+
+    /// Accounts for the checkpoint's VLM part: its keys under [`VLM_PREFIX`] must be exactly
+    /// [`Self::keys`] with the same shapes. Every missing, mis-shaped and unexpected key is
+    /// reported together, as the strict loader does for the denoiser's keys.
+    pub fn check_checkpoint(&self, ckpt: &Checkpoint) -> std::result::Result<(), CheckpointError> {
+        let file = ckpt.file().to_string();
+        let expected = self.keys();
+        let mut problems = Vec::new();
+        let missing: Vec<String> = expected.keys().filter(|k| ckpt.info(k).is_none()).cloned().collect();
+        if !missing.is_empty() {
+            problems.push(CheckpointError::MissingKeys { file: file.clone(), keys: missing });
+        }
+        for (key, shape) in &expected {
+            if let Some(info) = ckpt.info(key) {
+                if &info.shape != shape {
+                    problems.push(CheckpointError::ShapeMismatch {
+                        file: file.clone(),
+                        key: key.clone(),
+                        expected: shape.clone(),
+                        found: info.shape.clone(),
+                    });
+                }
+            }
+        }
+        let unexpected: Vec<String> = ckpt
+            .keys()
+            .filter(|k| k.starts_with(VLM_PREFIX) && !expected.contains_key(*k))
+            .map(str::to_string)
+            .collect();
+        if !unexpected.is_empty() {
+            problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(CheckpointError::Mismatch { file, problems })
+        }
+    }
+}

@@ -1,0 +1,46 @@
+//! The verify rows against the official-code golden vectors (CONVENTIONS.md tolerances).
+
+mod common;
+
+use std::collections::BTreeMap;
+
+use wamachine_core::golden::{Report, Status, Tolerances};
+
+#[test]
+fn verify_passes_every_supported_row() {
+    let golden = common::golden();
+    let mut report = Report::new(&golden, Tolerances::default());
+    wamachine_motus::verify(&golden, &mut report).unwrap();
+    println!("{report}");
+    assert_eq!(report.count(Status::Failed), 0, "failed rows:\n{report}");
+
+    // worst L2-relative error per row group (name up to the first index)
+    let mut worst: BTreeMap<String, (f64, String)> = BTreeMap::new();
+    for (name, row) in report.rows() {
+        if let Some(e) = row.rel_l2 {
+            let group = name.split('.').take_while(|p| p.parse::<usize>().is_err()).collect::<Vec<_>>().join(".");
+            let slot = worst.entry(group).or_insert((0.0, String::new()));
+            if e >= slot.0 {
+                *slot = (e, name.to_string());
+            }
+        }
+    }
+    for (group, (e, name)) in &worst {
+        println!("worst {group:<24} {e:.3e} ({name})");
+    }
+
+    // the VLM itself (a later issue) and the pure inputs are the only rows left
+    let unsupported: Vec<&str> =
+        report.rows().filter(|(_, r)| r.status == Status::NotSupported).map(|(n, _)| n).collect();
+    let owned_elsewhere = |n: &str| {
+        n.starts_with("vlm.") || n.starts_with("in.") || n.starts_with("infer.noise_") || n == "infer.first_frame"
+    };
+    assert!(unsupported.iter().all(|n| owned_elsewhere(n)), "{unsupported:?}");
+    assert_eq!(unsupported.len(), 20);
+    assert_eq!(report.count(Status::Passed), 105);
+    for must in
+        ["und.h.0", "video.h.4", "action.h.4", "und.h.4", "out.video_velocity", "infer.actions", "dbg.l0.joint_q"]
+    {
+        assert_eq!(report.rows().find(|(n, _)| *n == must).unwrap().1.status, Status::Passed, "{must}");
+    }
+}

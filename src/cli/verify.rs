@@ -1,0 +1,37 @@
+//! `wamachine verify --model M --golden DIR [--tol X] [--strict]`.
+
+use super::ModelId;
+use anyhow::Context;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use wamachine_core::golden::{Golden, Report, Tolerances};
+
+#[derive(Debug, clap::Args)]
+pub struct VerifyArgs {
+    /// Model architecture of the golden folder.
+    #[arg(long, value_enum)]
+    model: ModelId,
+    /// Golden folder (config.json, io.safetensors, weights / official checkpoint).
+    #[arg(long)]
+    golden: PathBuf,
+    /// Single-call tolerance (L2-relative); trajectory tolerance is scaled by the same factor.
+    #[arg(long, default_value_t = 1e-5)]
+    tol: f64,
+    /// Also fail on tensors this build does not support yet.
+    #[arg(long)]
+    strict: bool,
+}
+
+pub fn run(args: VerifyArgs) -> anyhow::Result<ExitCode> {
+    let golden =
+        Golden::open(&args.golden).with_context(|| format!("opening golden folder {}", args.golden.display()))?;
+    let mut report = Report::new(&golden, Tolerances { single: args.tol });
+    let verified = match args.model {
+        ModelId::Cosmos | ModelId::Fastwam => Ok(()),
+        ModelId::Motus => wamachine_motus::verify(&golden, &mut report),
+    };
+    verified.with_context(|| format!("verifying {} against {}", args.model.as_str(), args.golden.display()))?;
+    println!("wamachine verify --model {} --golden {}", args.model.as_str(), args.golden.display());
+    println!("{report}");
+    Ok(if report.success(args.strict) { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
