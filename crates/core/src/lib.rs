@@ -6,11 +6,17 @@
 //!   `output`) and the per-stream hidden state Residual Rescaling works on.
 //! - [`nn`]: norms, activations, AdaLN modulation, timestep sinusoid, RoPE, attention, patchify.
 //! - [`golden`]: comparison of computed tensors with the official-code golden vectors.
+//! - [`device`]: `cpu` / `cuda[:N]` device selection; [`profile`]: op-level GPU time breakdown;
+//!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture.
 pub mod checkpoint;
+#[cfg(feature = "cuda")]
+pub mod cuda;
+pub mod device;
 pub mod dit;
 pub mod golden;
 pub mod hidden;
 pub mod nn;
+pub mod profile;
 pub mod split;
 
 pub use dit::SplitDit;

@@ -197,3 +197,36 @@ fn loads_cast_to_bf16_through_a_strict_var_builder() {
     }
     strict.finish().unwrap();
 }
+
+/// The fuzz seeds were written by Python's own pickler (protocols 2, 4, 5) with the globals
+/// `torch.save` emits: OrderedDict state dicts, `_rebuild_parameter`, `_rebuild_from_type_v2`,
+/// memoized aliases. Every storage record holds the bytes 0..64.
+#[test]
+fn python_pickler_files_of_protocols_2_4_5() {
+    let seed = |name: &str| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/seeds/torch_zip").join(name);
+    let bytes = |range: std::ops::Range<u8>| range.collect::<Vec<u8>>();
+    for name in ["seed0.pt", "seed2.pt"] {
+        let ckpt = Checkpoint::open(seed(name)).unwrap().map(&KeyMap::cosmos_policy()).unwrap();
+        assert_eq!(ckpt.keys().collect::<Vec<_>>(), vec!["blocks.0.b", "blocks.0.w", "h", "p", "s"], "{name}");
+        assert_eq!(ckpt.raw_bytes("blocks.0.w").unwrap(), bytes(0..32), "{name}");
+        assert_eq!(ckpt.raw_bytes("blocks.0.b").unwrap(), bytes(32..64), "{name}: offset 8 floats");
+        assert_eq!(ckpt.info("h").unwrap().dtype, StoredDtype::Candle(DType::BF16));
+        assert_eq!(ckpt.raw_bytes("h").unwrap(), bytes(8..32), "{name}: bf16 [2, 2, 3] at offset 4");
+        assert_eq!(ckpt.raw_bytes("p").unwrap(), bytes(8..20), "{name}: parameter");
+        assert_eq!(ckpt.raw_bytes("s").unwrap(), bytes(4..12), "{name}: tensor subclass");
+        assert_eq!(ckpt.skipped().len(), 2, "{name}: counter and extra state");
+    }
+    for name in ["seed1.pt", "seed3.pt"] {
+        let ckpt = Checkpoint::open(seed(name)).unwrap().map(&KeyMap::motus()).unwrap();
+        let embed = "vlm_model.model.language_model.embed_tokens.weight";
+        assert_eq!(ckpt.keys().collect::<Vec<_>>(), vec!["video_model.x", embed, "y"], "{name}");
+        assert_eq!(ckpt.aliases().len(), 2, "{name}");
+        assert!(matches!(
+            ckpt.get("y", &Device::Cpu),
+            Err(wamachine_core::checkpoint::CheckpointError::NonContiguous { .. })
+        ));
+        let mut skipped: Vec<&str> = ckpt.skipped().iter().map(|s| s.key.as_str()).collect();
+        skipped.sort_unstable();
+        assert_eq!(skipped, vec!["7", "f", "l", "n", "size", "step", "torch_dtype"], "{name}");
+    }
+}

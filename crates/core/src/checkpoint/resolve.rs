@@ -21,7 +21,8 @@ pub fn hf_cache_dir() -> Option<PathBuf> {
 
 /// Resolves `spec` with the cache of [`hf_cache_dir`] (see [`resolve_in`]).
 pub fn resolve(spec: &str) -> Result<PathBuf, CheckpointError> {
-    resolve_in(spec, &hf_cache_dir().unwrap_or_default())
+    let cache = hf_cache_dir().unwrap_or_else(|| PathBuf::from("<none: HF_HUB_CACHE, HF_HOME and HOME unset>"));
+    resolve_in(spec, &cache)
 }
 
 /// Resolves a checkpoint spec to a file:

@@ -1,15 +1,65 @@
 //! AdaLN modulation and gated residuals.
+//!
+//! On CUDA each is one fused pass when `shift`/`scale`/`gate` broadcast as per-group rows
+//! ([`super::fused::group_rows`]); [`layer_norm_modulate`] fuses the preceding LayerNorm too.
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
+
+#[cfg(feature = "cuda")]
+use super::fused::{self, Kernel};
+use crate::profile::{self, Op};
 
 /// `x·(1 + scale) + shift`, broadcasting `shift`/`scale` over the token axes.
 pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let _p = profile::scope(Op::Modulate, x);
+    #[cfg(feature = "cuda")]
+    if fused::applies(Kernel::Modulate, x)
+        && fused::kernel_dtype(x.dtype())
+        && shift.dtype() == x.dtype()
+        && scale.dtype() == x.dtype()
+    {
+        if let (Some(a), Some(b)) = (fused::group_rows_of(x, shift), fused::group_rows_of(x, scale)) {
+            if a.rows_per_group == b.rows_per_group && a.group_stride == b.group_stride {
+                return super::cuda_kernels::modulate(&x.contiguous()?, shift, scale, a);
+            }
+        }
+    }
     x.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(shift)
 }
 
-/// `h + gate·y`, broadcasting `gate` over the token axes.
+/// `LN(x)·(1 + scale) + shift` (LayerNorm without affine over the last dim, then
+/// [`modulate`]): one kernel on CUDA, exactly `modulate(&layer_norm(x, eps)?, shift, scale)`
+/// on the CPU.
+pub fn layer_norm_modulate(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    layer_norm_modulate_to(x, shift, scale, eps, x.dtype())
+}
+
+/// [`layer_norm_modulate`] with the result in `out` (e.g. the bf16 input of the next GEMM from
+/// an f32 residual stream): on CUDA the kernel writes `out` directly (no cast kernel); on the CPU
+/// exactly `layer_norm_modulate(..)?.to_dtype(out)`.
+pub fn layer_norm_modulate_to(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f64, out: DType) -> Result<Tensor> {
+    if let Some(y) = super::norm::fused_layer_norm(x, eps, None, Some((shift, scale)), out)? {
+        return Ok(y);
+    }
+    modulate(&super::layer_norm(x, eps)?, shift, scale)?.to_dtype(out)
+}
+
+/// `h + gate·y`, broadcasting `gate` over the token axes; `y` is cast to `h`'s dtype first (an
+/// f32 residual stream takes a bf16 sub-layer output as is; on CUDA without a cast kernel).
 pub fn gated_add(h: &Tensor, gate: &Tensor, y: &Tensor) -> Result<Tensor> {
-    h + y.broadcast_mul(gate)?
+    let _p = profile::scope(Op::Residual, h);
+    #[cfg(feature = "cuda")]
+    if fused::applies(Kernel::GatedAdd, h)
+        && fused::kernel_dtype(h.dtype())
+        && gate.dtype() == h.dtype()
+        && (y.dtype() == h.dtype() || (h.dtype() == DType::F32 && y.dtype() == DType::BF16))
+        && y.dims() == h.dims()
+    {
+        if let Some(g) = fused::group_rows_of(h, gate) {
+            return super::cuda_kernels::gated_add(&h.contiguous()?, gate, &y.contiguous()?, g);
+        }
+    }
+    h + y.to_dtype(h.dtype())?.broadcast_mul(gate)?
 }
 
 #[cfg(test)]
@@ -27,5 +77,9 @@ mod tests {
         assert_eq!(y, vec![vec![2.5, 1.5], vec![6.5, 3.5]]);
         let g = gated_add(&x, &Tensor::new(&[[2f32, 0.]], d).unwrap(), &x).unwrap();
         assert_eq!(g.to_vec2::<f32>().unwrap(), vec![vec![3., 2.], vec![9., 4.]]);
+        // the fused form is the composition on the CPU, bit for bit
+        let ln = layer_norm_modulate(&x, &shift, &scale, 1e-6).unwrap().to_vec2::<f32>().unwrap();
+        let comp = modulate(&crate::nn::layer_norm(&x, 1e-6).unwrap(), &shift, &scale).unwrap();
+        assert_eq!(ln, comp.to_vec2::<f32>().unwrap());
     }
 }

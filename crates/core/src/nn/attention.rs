@@ -2,6 +2,10 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
+#[cfg(feature = "cuda")]
+use super::fused::{self, Kernel};
+use crate::profile::{self, Op};
+
 /// Keys and values of earlier tokens, `[B, heads, tokens, d]` each (e.g. Fast-WAM's video
 /// prefill K/V, read by every action step of a replan).
 #[derive(Clone, Debug)]
@@ -21,8 +25,20 @@ impl KvCache {
 ///
 /// `mask` is additive (0 where attending is allowed, −∞ elsewhere), broadcastable to
 /// `[B, H, Nq, Nk]`. Logits and softmax are computed in f32 whatever the input dtype.
+///
+/// On CUDA: bf16 with head dim 32/64/128 and a mask of shape `[Nq, Nk]` (or none) runs the fused
+/// flash-attention kernel (the result is a transposed view of `[B, Nq, H, d]`, so
+/// [`merge_heads`] is a free reshape); otherwise the logits come from cuBLAS in the input dtype
+/// and the fused softmax kernel applies scale and mask in f32.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let _p = profile::scope(Op::Attention, q);
+    #[cfg(feature = "cuda")]
+    if let Some(o) = fused_attention(q, k, v, mask, scale)? {
+        return Ok(o);
+    }
     let dtype = q.dtype();
+    // (a strided head view, see `split_heads_lazy`, is made dense for the GEMM; a no-op otherwise)
+    let k = &k.contiguous()?;
     let logits = (q * scale)?.matmul(&k.t()?)?.to_dtype(DType::F32)?;
     let logits = match mask {
         Some(m) => logits.broadcast_add(&m.to_dtype(DType::F32)?)?,
@@ -38,6 +54,57 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
     probs.matmul(&v.contiguous()?)
 }
 
+/// The mask as a `[Nq, Nk]` f32 matrix with a contiguous last dim, if it is one (leading dims
+/// of size 1 are dropped).
+#[cfg(feature = "cuda")]
+fn mask_2d(mask: Option<&Tensor>, nq: usize, nk: usize) -> Result<Option<Option<Tensor>>> {
+    let Some(m) = mask else { return Ok(Some(None)) };
+    if m.dtype() != DType::F32 || m.rank() < 2 || m.dims()[..m.rank() - 2].iter().any(|&d| d != 1) {
+        return Ok(None);
+    }
+    let m2 = m.reshape((m.dim(D::Minus2)?, m.dim(D::Minus1)?))?;
+    if m2.dims() != [nq, nk] {
+        return Ok(None);
+    }
+    let m2 = if m2.layout().stride()[1] == 1 { m2 } else { m2.contiguous()? };
+    Ok(Some(Some(m2)))
+}
+
+#[cfg(feature = "cuda")]
+fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Option<Tensor>> {
+    if !q.device().is_cuda() || q.track_op() || k.track_op() || v.track_op() || q.rank() != 4 {
+        return Ok(None);
+    }
+    let (b, h, nq, d) = q.dims4()?;
+    let (kb, kh, nk, kd) = k.dims4()?;
+    if v.dims() != k.dims() || (kb, kh, kd) != (b, h, d) || nq == 0 || nk == 0 {
+        return Ok(None);
+    }
+    let Some(m2) = mask_2d(mask, nq, nk)? else { return Ok(None) };
+    let same = q.dtype() == k.dtype() && q.dtype() == v.dtype();
+    let unit = |t: &Tensor| -> Result<Tensor> {
+        if t.layout().stride()[3] == 1 {
+            Ok(t.clone())
+        } else {
+            t.contiguous()
+        }
+    };
+    if fused::is_enabled(Kernel::FlashAttention)
+        && same
+        && q.dtype() == DType::BF16
+        && super::cuda_kernels::FLASH_HEAD_DIMS.contains(&d)
+    {
+        let o = super::cuda_kernels::flash_attention(&unit(q)?, &unit(k)?, &unit(v)?, m2.as_ref(), scale)?;
+        return Ok(Some(o));
+    }
+    if fused::is_enabled(Kernel::Softmax) && same && fused::kernel_dtype(q.dtype()) {
+        let logits = q.contiguous()?.matmul(&k.contiguous()?.t()?)?.contiguous()?;
+        let probs = super::cuda_kernels::softmax(&logits, m2.as_ref(), scale as f32)?;
+        return Ok(Some(probs.matmul(&v.contiguous()?)?));
+    }
+    Ok(None)
+}
+
 /// Additive mask `[nq, nk]` (f32): 0 where `allowed(i, j)`, −∞ elsewhere.
 pub fn additive_mask(nq: usize, nk: usize, device: &Device, allowed: impl Fn(usize, usize) -> bool) -> Result<Tensor> {
     let data: Vec<f32> =
@@ -47,6 +114,7 @@ pub fn additive_mask(nq: usize, nk: usize, device: &Device, allowed: impl Fn(usi
 
 /// `[B, N, H·d]` → `[B, H, N, d]` (contiguous); head h = channels `[h·d, (h+1)·d)`.
 pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let _p = profile::scope(Op::Layout, x);
     let (b, n, c) = x.dims3()?;
     if !c.is_multiple_of(heads) {
         candle_core::bail!("split_heads: {c} channels do not split into {heads} heads");
@@ -54,8 +122,88 @@ pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
     x.reshape((b, n, heads, c / heads))?.transpose(1, 2)?.contiguous()
 }
 
+/// [`split_heads`] without the copy where every consumer reads strides: on CUDA with batch 1 the
+/// result is a `[B, H, N, d]` view of the `[B, N, H·d]` buffer (the fused attention and cuBLAS
+/// read it as is); everywhere else exactly [`split_heads`] (contiguous).
+pub fn split_heads_lazy(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, c) = x.dims3()?;
+    if x.device().is_cuda() && b == 1 && c.is_multiple_of(heads) && x.is_contiguous() {
+        return x.reshape((b, n, heads, c / heads))?.transpose(1, 2);
+    }
+    split_heads(x, heads)
+}
+
+/// The q/k path of the DiT attentions: `[B, N, H·d]` → heads `[B, H, N, d]` of `RMS(x)` (per
+/// head when `norm` has d weights, across all heads when it has H·d), rotated by `rope` (f32
+/// math) when given.
+///
+/// CPU: exactly the models' composition — per head: `split_heads` → `norm` → `rope.apply_f32`;
+/// across heads: `norm` → `split_heads` → `rope.apply_f32`. CUDA (d ∈ {32, 64, 128, 256},
+/// H ≤ 32): one fused kernel, no copies; with batch 1 the result is a view (see
+/// [`split_heads_lazy`]).
+pub fn norm_rope_heads(
+    x: &Tensor,
+    heads: usize,
+    norm: &super::RmsNorm,
+    rope: Option<&super::RopeTable>,
+) -> Result<Tensor> {
+    let (_b, _n, c) = x.dims3()?;
+    #[cfg(feature = "cuda")]
+    let (b, n) = (_b, _n);
+    if !c.is_multiple_of(heads) {
+        candle_core::bail!("norm_rope_heads: {c} channels do not split into {heads} heads");
+    }
+    let d = c / heads;
+    let w_len = norm.weight().elem_count();
+    if w_len != d && w_len != c {
+        candle_core::bail!("norm_rope_heads: norm weight of {w_len} for {heads} heads of {d}");
+    }
+    #[cfg(feature = "cuda")]
+    {
+        let dtypes_ok = matches!(
+            (x.dtype(), norm.weight().dtype()),
+            (DType::F32, DType::F32) | (DType::BF16, DType::F32) | (DType::BF16, DType::BF16)
+        );
+        let rope_ok = rope.is_none_or(|r| r.cos().dtype() == DType::F32 && r.angles().dims() == [n, d / 2]);
+        if fused::applies(Kernel::RmsNorm, x)
+            && (rope.is_none() || fused::is_enabled(Kernel::Rope))
+            && dtypes_ok
+            && rope_ok
+            && matches!(d, 32 | 64 | 128 | 256)
+            && heads <= 32
+        {
+            let _p = profile::scope(Op::Norm, x);
+            let tables = match rope {
+                Some(r) => {
+                    Some((r.cos().contiguous()?, r.sin().contiguous()?, r.pairing() == super::RopePairing::Interleaved))
+                }
+                None => None,
+            };
+            let y = super::cuda_kernels::qk_norm_rope(
+                &x.contiguous()?,
+                heads,
+                &norm.weight().contiguous()?,
+                norm.eps(),
+                tables.as_ref().map(|(c, s, i)| (c, s, *i)),
+            )?;
+            let y = y.reshape((b, n, heads, d))?.transpose(1, 2)?;
+            return if b == 1 { Ok(y) } else { y.contiguous() };
+        }
+    }
+    let h = if w_len == d {
+        candle_core::Module::forward(norm, &split_heads(x, heads)?)?
+    } else {
+        split_heads(&candle_core::Module::forward(norm, x)?, heads)?
+    };
+    match rope {
+        Some(r) => r.apply_f32(&h),
+        None => Ok(h),
+    }
+}
+
 /// `[B, H, N, d]` → `[B, N, H·d]`.
 pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let _p = profile::scope(Op::Layout, x);
     let (b, h, n, d) = x.dims4()?;
     x.transpose(1, 2)?.reshape((b, n, h * d))
 }

@@ -2,18 +2,26 @@
 //!
 //! Reference checks run in f32; for bf16 speed paths the blocks keep the statistics and the
 //! position/time tables in f32 (as the official code does) and say so where they do.
+//!
+//! On CUDA tensors the norms, the modulation, the gated residual, the bias add, RoPE and the
+//! attention dispatch to fused kernels ([`fused`]); the CPU path is the candle-op composition.
 
 pub mod activation;
 pub mod adaln;
 pub mod attention;
+#[cfg(feature = "cuda")]
+pub(crate) mod cuda_kernels;
+pub mod fused;
+pub mod linear;
 pub mod norm;
 pub mod patch;
 pub mod rope;
 pub mod timestep;
 
 pub use activation::Activation;
-pub use adaln::{gated_add, modulate};
-pub use attention::{attention, merge_heads, split_heads, KvCache};
+pub use adaln::{gated_add, layer_norm_modulate, layer_norm_modulate_to, modulate};
+pub use attention::{attention, merge_heads, norm_rope_heads, split_heads, split_heads_lazy, KvCache};
+pub use linear::{linear, linear_act};
 pub use norm::{layer_norm, LayerNorm, RmsNorm};
 pub use patch::{patchify, unpatchify, Patch};
 pub use rope::{RopeAxis, RopeFreqs, RopePairing, RopeTable};

@@ -1,11 +1,81 @@
 //! LayerNorm (with or without affine) and RMSNorm; statistics always in f32.
+//!
+//! On CUDA (f32/bf16, D ≤ 4096) each is one fused kernel ([`super::fused`]) that also takes an
+//! AdaLN modulation ([`super::layer_norm_modulate`]); the CPU path is the op composition below.
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+#[cfg(feature = "cuda")]
+use super::fused::{self, Kernel};
+use crate::profile::{self, Op};
+
+/// The fused LayerNorm kernel, when it applies: `LN(x) [·w + b] [·(1 + scale) + shift]`, all
+/// tensors in `x`'s dtype, `w`/`b` of shape `[D]`, `shift`/`scale` per-group rows of `x`.
+#[cfg(feature = "cuda")]
+pub(crate) fn fused_layer_norm(
+    x: &Tensor,
+    eps: f64,
+    affine: Option<(&Tensor, &Tensor)>,
+    modulation: Option<(&Tensor, &Tensor)>,
+    out: DType,
+) -> Result<Option<Tensor>> {
+    let d = x.dim(D::Minus1)?;
+    let dt = x.dtype();
+    if !fused::applies(Kernel::LayerNorm, x)
+        || !fused::kernel_dtype(dt)
+        || d == 0
+        || d > super::cuda_kernels::MAX_NORM_DIM
+        || !(out == dt || (dt == DType::F32 && out == DType::BF16))
+    {
+        return Ok(None);
+    }
+    if let Some((w, b)) = affine {
+        if w.dtype() != dt || b.dtype() != dt || w.dims() != [d] || b.dims() != [d] {
+            return Ok(None);
+        }
+    }
+    let groups = match modulation {
+        None => None,
+        Some((shift, scale)) => {
+            if shift.dtype() != dt || scale.dtype() != dt {
+                return Ok(None);
+            }
+            match (fused::group_rows_of(x, shift), fused::group_rows_of(x, scale)) {
+                (Some(a), Some(b)) if a.rows_per_group == b.rows_per_group && a.group_stride == b.group_stride => {
+                    Some((shift, scale, a))
+                }
+                _ => return Ok(None),
+            }
+        }
+    };
+    let _p = profile::scope(Op::Norm, x);
+    let x = x.contiguous()?;
+    let affine = match affine {
+        Some((w, b)) => Some((w.contiguous()?, b.contiguous()?)),
+        None => None,
+    };
+    super::cuda_kernels::layer_norm(&x, eps, affine.as_ref().map(|(w, b)| (w, b)), groups, out).map(Some)
+}
+
+#[cfg(not(feature = "cuda"))]
+pub(crate) fn fused_layer_norm(
+    _: &Tensor,
+    _: f64,
+    _: Option<(&Tensor, &Tensor)>,
+    _: Option<(&Tensor, &Tensor)>,
+    _: DType,
+) -> Result<Option<Tensor>> {
+    Ok(None)
+}
+
 /// `(x − mean) / sqrt(var + eps)` over the last dim (biased variance), two-pass in f32,
 /// cast back to the input dtype.
 pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if let Some(y) = fused_layer_norm(x, eps, None, None, x.dtype())? {
+        return Ok(y);
+    }
+    let _p = profile::scope(Op::Norm, x);
     let dtype = x.dtype();
     let x = x.to_dtype(DType::F32)?;
     let centered = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
@@ -37,6 +107,9 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = fused_layer_norm(x, self.eps, self.affine.as_ref().map(|(w, b)| (w, b)), None, x.dtype())? {
+            return Ok(y);
+        }
         let y = layer_norm(x, self.eps)?;
         match &self.affine {
             None => Ok(y),
@@ -45,7 +118,8 @@ impl Module for LayerNorm {
     }
 }
 
-/// `x / sqrt(mean(x²) + eps) · g` over the last dim, accumulated in f32.
+/// `x / sqrt(mean(x²) + eps) · g` over the last dim, computed in f32 whatever the input dtype
+/// (as TransformerEngine and the Wan code do), the result cast back to the input dtype.
 #[derive(Clone, Debug)]
 pub struct RmsNorm {
     weight: Tensor,
@@ -55,11 +129,19 @@ pub struct RmsNorm {
 impl RmsNorm {
     /// RMSNorm with a learned `weight` of size `dim`.
     pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { weight: vb.get(dim, "weight")?, eps: eps as f32 })
+        Ok(Self::from_weight(vb.get(dim, "weight")?, eps))
     }
 
     pub fn from_weight(weight: Tensor, eps: f64) -> Self {
         Self { weight, eps: eps as f32 }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn eps(&self) -> f32 {
+        self.eps
     }
 }
 
@@ -67,10 +149,32 @@ impl Module for RmsNorm {
     /// Fused kernel for inference; the composed (differentiable) form when gradients are tracked.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.track_op() || self.weight.track_op() {
-            candle_nn::ops::rms_norm_slow(x, &self.weight, self.eps)
-        } else {
-            candle_nn::ops::rms_norm(&x.contiguous()?, &self.weight, self.eps)
+            // (a weight of another dtype, e.g. an f32 norm on bf16 activations, is cast to x's)
+            return candle_nn::ops::rms_norm_slow(x, &self.weight.to_dtype(x.dtype())?, self.eps);
         }
+        let _p = profile::scope(Op::Norm, x);
+        #[cfg(feature = "cuda")]
+        {
+            let d = x.dim(D::Minus1)?;
+            let dtypes_ok = matches!(
+                (x.dtype(), self.weight.dtype()),
+                (DType::F32, DType::F32) | (DType::BF16, DType::F32) | (DType::BF16, DType::BF16)
+            );
+            if fused::applies(Kernel::RmsNorm, x)
+                && dtypes_ok
+                && d > 0
+                && d <= super::cuda_kernels::MAX_NORM_DIM
+                && self.weight.dims() == [d]
+            {
+                return super::cuda_kernels::rms_norm(&x.contiguous()?, &self.weight.contiguous()?, self.eps);
+            }
+        }
+        let y = candle_nn::ops::rms_norm(
+            &x.to_dtype(DType::F32)?.contiguous()?,
+            &self.weight.to_dtype(DType::F32)?,
+            self.eps,
+        )?;
+        y.to_dtype(x.dtype())
     }
 }
 
@@ -106,5 +210,11 @@ mod tests {
         let y = rms.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         let r = (5f32).sqrt();
         assert!((y[0][0] - 1.0 / r).abs() < 1e-6 && (y[0][1] - 6.0 / r).abs() < 1e-6);
+        // bf16 input: statistics in f32, one rounding at the end.
+        let xb = Tensor::new(&[[1f32, 3.]], d).unwrap().to_dtype(DType::BF16).unwrap();
+        let yb = rms.forward(&xb).unwrap();
+        assert_eq!(yb.dtype(), DType::BF16);
+        let want = [half::bf16::from_f32(1.0 / r), half::bf16::from_f32(6.0 / r)];
+        assert_eq!(yb.to_vec2::<half::bf16>().unwrap()[0], want.to_vec());
     }
 }

@@ -2,7 +2,8 @@
 //!
 //! Both Cosmos and Wan embed patches with the channel as the **slowest** feature index
 //! (`f = ((c·pt + kt)·ph + kh)·pw + kw`, the flatten order of a Conv3d weight) and emit them with
-//! the channel as the **fastest** index (`f = ((kt·ph + kh)·pw + kw)·C + c`).
+//! the channel as the **fastest** index (`f = ((kt·ph + kh)·pw + kw)·C + c`; with the temporal
+//! patch 1 that all three models use, this is also Cosmos's official (p1, p2, t, C) order).
 
 use candle_core::{Result, Tensor};
 

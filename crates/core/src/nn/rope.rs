@@ -9,6 +9,8 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 
+use crate::profile::{self, Op};
+
 /// How the channels of a head form rotation pairs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RopePairing {
@@ -122,8 +124,39 @@ impl RopeTable {
         })
     }
 
+    /// Rotates `x` in f32 with the f32 tables and returns it in `x`'s dtype (the official
+    /// TransformerEngine / complex128 rotations): exactly `apply(x as f32)` cast back on the CPU,
+    /// one fused kernel (no casts) on CUDA.
+    pub fn apply_f32(&self, x: &Tensor) -> Result<Tensor> {
+        let _p = profile::scope(Op::Rope, x);
+        #[cfg(feature = "cuda")]
+        {
+            use super::fused::{self, Kernel};
+            let dims = x.dims();
+            let r = dims.len();
+            let (tokens, half) = self.angles.dims2()?;
+            if fused::applies(Kernel::Rope, x)
+                && fused::kernel_dtype(x.dtype())
+                && r >= 2
+                && dims[r - 2] == tokens
+                && dims[r - 1] == 2 * half
+                && self.cos.dtype() == DType::F32
+            {
+                let interleaved = self.pairing == RopePairing::Interleaved;
+                return super::cuda_kernels::rope(
+                    &x.contiguous()?,
+                    &self.cos.contiguous()?,
+                    &self.sin.contiguous()?,
+                    interleaved,
+                );
+            }
+        }
+        self.apply(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
+    }
+
     /// Rotates `x` `[B, heads, tokens, d]`: pair (a, b) with angle φ → (a·cosφ − b·sinφ, a·sinφ + b·cosφ).
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let _p = profile::scope(Op::Rope, x);
         let x = x.contiguous()?;
         let (cos, sin) = if self.cos.dtype() == x.dtype() {
             (self.cos.clone(), self.sin.clone())

@@ -1,0 +1,109 @@
+//! Device selection: `cpu`, `cuda` or `cuda:N`, the same code path on every device.
+//!
+//! A binary built without the `cuda` feature answers `cuda` with a one-line error; a CUDA build
+//! needs the NVIDIA driver to start at all (dynamic linking, no CPU fallback in the binary).
+
+use candle_core::Device;
+
+/// A device string that could not be turned into a device.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error("unknown device `{0}` (expected `cpu`, `cuda` or `cuda:N`)")]
+    Unknown(String),
+    #[error("device `{0}`: this binary was built without CUDA (rebuild with `--features cuda`)")]
+    NoCuda(String),
+    #[error("device `{spec}`: {source}")]
+    Open {
+        spec: String,
+        #[source]
+        source: candle_core::Error,
+    },
+}
+
+/// What a device string names, before anything is opened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeviceSpec {
+    Cpu,
+    Cuda(usize),
+}
+
+impl DeviceSpec {
+    /// `cpu`, `cuda` (= `cuda:0`) or `cuda:N` (surrounding whitespace and case ignored).
+    pub fn parse(spec: &str) -> Result<Self, DeviceError> {
+        let s = spec.trim().to_ascii_lowercase();
+        match s.as_str() {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" | "gpu" => Ok(Self::Cuda(0)),
+            _ => match s.strip_prefix("cuda:") {
+                Some(n) => n.parse().map(Self::Cuda).map_err(|_| DeviceError::Unknown(spec.to_string())),
+                None => Err(DeviceError::Unknown(spec.to_string())),
+            },
+        }
+    }
+
+    /// Opens the device (for CUDA: a context on ordinal N with candle's default stream).
+    pub fn open(self) -> Result<Device, DeviceError> {
+        match self {
+            Self::Cpu => Ok(Device::Cpu),
+            Self::Cuda(n) => open_cuda(n),
+        }
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn open_cuda(ordinal: usize) -> Result<Device, DeviceError> {
+    Device::new_cuda(ordinal).map_err(|source| DeviceError::Open { spec: format!("cuda:{ordinal}"), source })
+}
+
+#[cfg(not(feature = "cuda"))]
+fn open_cuda(ordinal: usize) -> Result<Device, DeviceError> {
+    Err(DeviceError::NoCuda(format!("cuda:{ordinal}")))
+}
+
+/// `cpu` → [`Device::Cpu`]; `cuda` / `cuda:N` → a CUDA device (see [`DeviceSpec::parse`]).
+pub fn parse(spec: &str) -> Result<Device, DeviceError> {
+    DeviceSpec::parse(spec)?.open()
+}
+
+/// Whether this binary was built with the `cuda` feature.
+pub fn cuda_built() -> bool {
+    cfg!(feature = "cuda")
+}
+
+/// A short human-readable name: `cpu`, or `cuda:N (NVIDIA H100 80GB HBM3)`.
+pub fn describe(device: &Device) -> String {
+    match device {
+        Device::Cpu => "cpu".to_string(),
+        #[cfg(feature = "cuda")]
+        Device::Cuda(d) => {
+            let ctx = d.cuda_stream().context().clone();
+            let name = ctx.name().unwrap_or_else(|_| "unknown GPU".into());
+            format!("cuda:{} ({name})", ctx.ordinal())
+        }
+        other => format!("{:?}", other.location()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_device_strings() {
+        assert_eq!(DeviceSpec::parse("cpu").unwrap(), DeviceSpec::Cpu);
+        assert_eq!(DeviceSpec::parse(" CUDA ").unwrap(), DeviceSpec::Cuda(0));
+        assert_eq!(DeviceSpec::parse("cuda:3").unwrap(), DeviceSpec::Cuda(3));
+        for bad in ["", "cuda:", "cuda:x", "tpu", "cuda:-1"] {
+            assert!(matches!(DeviceSpec::parse(bad), Err(DeviceError::Unknown(_))), "{bad}");
+        }
+        assert!(matches!(parse("cpu"), Ok(Device::Cpu)));
+    }
+
+    #[cfg(not(feature = "cuda"))]
+    #[test]
+    fn cuda_without_the_feature_is_one_clear_line() {
+        let err = parse("cuda:1").unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("built without CUDA") && !msg.contains('\n'), "{msg}");
+    }
+}

@@ -1,0 +1,434 @@
+//! Launchers of the fused kernels in `kernels/*.cu` (PTX built by `build.rs`, JIT-compiled by
+//! the driver on first use). Each takes tensors whose layout the caller has checked (see
+//! [`super::fused`]) and returns a fresh contiguous tensor on the same device and stream.
+
+use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaView, DeviceRepr, LaunchConfig, PushKernelArg};
+use candle_core::cuda_backend::{CudaDType, WrapErr};
+use candle_core::op::BackpropOp;
+use candle_core::{bail, CudaDevice, CudaStorage, DType, Device, Layout, Result, Shape, Storage, Tensor};
+use half::bf16;
+
+use super::fused::GroupRows;
+
+const NORM_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/norm.ptx"));
+const ELEMENTWISE_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/elementwise.ptx"));
+const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
+
+const NORM_MODULE: &str = "wamachine_norm";
+const ELEMENTWISE_MODULE: &str = "wamachine_elementwise";
+const FLASH_MODULE: &str = "wamachine_flash_attn";
+
+/// Largest row the norm kernels hold in registers (128 threads × 32).
+pub const MAX_NORM_DIM: usize = 4096;
+/// Head dims of the flash-attention kernel.
+pub const FLASH_HEAD_DIMS: [usize; 3] = [32, 64, 128];
+
+fn cuda_device(t: &Tensor) -> Result<CudaDevice> {
+    match t.device() {
+        Device::Cuda(d) => Ok(d.clone()),
+        _ => bail!("fused kernel called on a non-CUDA tensor"),
+    }
+}
+
+fn view<'a, T: CudaDType>(s: &'a Storage, l: &Layout) -> Result<CudaView<'a, T>> {
+    match s {
+        Storage::Cuda(c) => Ok(c.as_cuda_slice::<T>()?.slice(l.start_offset()..)),
+        _ => bail!("fused kernel: not a CUDA tensor"),
+    }
+}
+
+fn wrap<T: CudaDType>(out: CudaSlice<T>, dev: &CudaDevice, shape: impl Into<Shape>) -> Tensor {
+    Tensor::from_storage(
+        Storage::Cuda(CudaStorage::wrap_cuda_slice(out, dev.clone())),
+        shape,
+        BackpropOp::none(),
+        false,
+    )
+}
+
+fn suffix(dtype: DType) -> Result<&'static str> {
+    match dtype {
+        DType::F32 => Ok("f32"),
+        DType::BF16 => Ok("bf16"),
+        d => bail!("fused kernel: unsupported dtype {d:?}"),
+    }
+}
+
+fn grid_rows_cols(rows: usize, cols: usize, threads: u32) -> LaunchConfig {
+    LaunchConfig {
+        grid_dim: (rows as u32, cols.div_ceil(threads as usize) as u32, 1),
+        block_dim: (threads, 1, 1),
+        shared_mem_bytes: 0,
+    }
+}
+
+macro_rules! by_dtype {
+    ($dtype:expr, $f:ident ( $($arg:expr),* )) => {
+        match $dtype {
+            DType::F32 => $f::<f32>($($arg),*),
+            DType::BF16 => $f::<bf16>($($arg),*),
+            d => bail!("fused kernel: unsupported dtype {d:?}"),
+        }
+    };
+}
+
+/// `LN(x) [·w + b] [·(1 + scale) + shift]` over the last dim; `x` contiguous, D ≤ 4096, every
+/// tensor in `x`'s dtype; `shift`/`scale` share one [`GroupRows`]. The result is in `out`
+/// (`x`'s dtype, or bf16 for an f32 `x`).
+pub(crate) fn layer_norm(
+    x: &Tensor,
+    eps: f64,
+    affine: Option<(&Tensor, &Tensor)>,
+    modulation: Option<(&Tensor, &Tensor, GroupRows)>,
+    out: DType,
+) -> Result<Tensor> {
+    match (x.dtype(), out) {
+        (DType::F32, DType::F32) => layer_norm_t::<f32, f32>(x, eps, affine, modulation, "layer_norm_f32"),
+        (DType::BF16, DType::BF16) => layer_norm_t::<bf16, bf16>(x, eps, affine, modulation, "layer_norm_bf16"),
+        (DType::F32, DType::BF16) => layer_norm_t::<f32, bf16>(x, eps, affine, modulation, "layer_norm_f32_to_bf16"),
+        (a, b) => bail!("layer_norm kernel: {a:?} -> {b:?} not built"),
+    }
+}
+
+fn layer_norm_t<T: CudaDType + DeviceRepr, O: CudaDType + DeviceRepr>(
+    x: &Tensor,
+    eps: f64,
+    affine: Option<(&Tensor, &Tensor)>,
+    modulation: Option<(&Tensor, &Tensor, GroupRows)>,
+    name: &str,
+) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let d = x.dim(candle_core::D::Minus1)?;
+    let rows = x.elem_count() / d.max(1);
+    let (xs, xl) = x.storage_and_layout();
+    let xv = view::<T>(&xs, xl)?;
+    let aff = affine.map(|(w, b)| (w.storage_and_layout(), b.storage_and_layout()));
+    let md = modulation.map(|(sh, sc, g)| (sh.storage_and_layout(), sc.storage_and_layout(), g));
+    let (wv, bv) = match &aff {
+        Some(((ws, wl), (bs, bl))) => (view::<T>(ws, wl)?, view::<T>(bs, bl)?),
+        None => (view::<T>(&xs, xl)?, view::<T>(&xs, xl)?),
+    };
+    let (shv, scv, rpg, ld) = match &md {
+        Some(((shs, shl), (scs, scl), g)) => {
+            (view::<T>(shs, shl)?, view::<T>(scs, scl)?, g.rows_per_group as u32, g.group_stride as u64)
+        }
+        None => (view::<T>(&xs, xl)?, view::<T>(&xs, xl)?, 1, 0),
+    };
+    let flags = u32::from(affine.is_some()) | (u32::from(modulation.is_some()) << 1);
+    let mut out = unsafe { dev.alloc::<O>(rows * d)? };
+    let f = dev.get_or_load_custom_func(name, NORM_MODULE, NORM_PTX)?;
+    let (d32, eps32) = (d as u32, eps as f32);
+    let mut b = f.builder();
+    b.arg(&xv).arg(&mut out).arg(&wv).arg(&bv).arg(&shv).arg(&scv).arg(&d32).arg(&rpg).arg(&ld).arg(&flags).arg(&eps32);
+    let cfg = LaunchConfig { grid_dim: (rows as u32, 1, 1), block_dim: (128, 1, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `x·rsqrt(mean(x²) + eps)·w` over the last dim, f32 inside, result in `x`'s dtype; `x`
+/// contiguous, D ≤ 4096; `w` `[D]` in f32 or `x`'s dtype.
+pub(crate) fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> Result<Tensor> {
+    let name = match (x.dtype(), w.dtype()) {
+        (DType::F32, DType::F32) => "rms_norm_f32_f32",
+        (DType::BF16, DType::F32) => "rms_norm_bf16_f32",
+        (DType::BF16, DType::BF16) => "rms_norm_bf16_bf16",
+        (a, b) => bail!("rms_norm kernel: unsupported dtypes {a:?} / {b:?}"),
+    };
+    match (x.dtype(), w.dtype()) {
+        (DType::F32, _) => rms_norm_t::<f32, f32>(x, w, eps, name),
+        (DType::BF16, DType::F32) => rms_norm_t::<bf16, f32>(x, w, eps, name),
+        _ => rms_norm_t::<bf16, bf16>(x, w, eps, name),
+    }
+}
+
+fn rms_norm_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
+    x: &Tensor,
+    w: &Tensor,
+    eps: f32,
+    name: &str,
+) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let d = x.dim(candle_core::D::Minus1)?;
+    let rows = x.elem_count() / d.max(1);
+    let (xs, xl) = x.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let xv = view::<T>(&xs, xl)?;
+    let wv = view::<W>(&ws, wl)?;
+    let mut out = unsafe { dev.alloc::<T>(rows * d)? };
+    let d32 = d as u32;
+    if d <= 256 {
+        let f = dev.get_or_load_custom_func(&format!("{name}_warp"), NORM_MODULE, NORM_PTX)?;
+        let rows64 = rows as u64;
+        let mut b = f.builder();
+        b.arg(&xv).arg(&mut out).arg(&wv).arg(&rows64).arg(&d32).arg(&eps);
+        let cfg =
+            LaunchConfig { grid_dim: (rows.div_ceil(4) as u32, 1, 1), block_dim: (128, 1, 1), shared_mem_bytes: 0 };
+        unsafe { b.launch(cfg) }.w()?;
+    } else {
+        let f = dev.get_or_load_custom_func(name, NORM_MODULE, NORM_PTX)?;
+        let mut b = f.builder();
+        b.arg(&xv).arg(&mut out).arg(&wv).arg(&d32).arg(&eps);
+        let cfg = LaunchConfig { grid_dim: (rows as u32, 1, 1), block_dim: (128, 1, 1), shared_mem_bytes: 0 };
+        unsafe { b.launch(cfg) }.w()?;
+    }
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `x·(1 + scale) + shift`, `x` contiguous, `shift`/`scale` per-group rows in `x`'s dtype.
+pub(crate) fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor, g: GroupRows) -> Result<Tensor> {
+    by_dtype!(x.dtype(), modulate_t(x, shift, scale, g))
+}
+
+fn modulate_t<T: CudaDType + DeviceRepr>(x: &Tensor, shift: &Tensor, scale: &Tensor, g: GroupRows) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let d = x.dim(candle_core::D::Minus1)?;
+    let (xs, xl) = x.storage_and_layout();
+    let (shs, shl) = shift.storage_and_layout();
+    let (scs, scl) = scale.storage_and_layout();
+    let (xv, shv, scv) = (view::<T>(&xs, xl)?, view::<T>(&shs, shl)?, view::<T>(&scs, scl)?);
+    let mut out = unsafe { dev.alloc::<T>(g.rows * d)? };
+    let f =
+        dev.get_or_load_custom_func(&format!("modulate_{}", suffix(x.dtype())?), ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let (d32, rpg, ld) = (d as u32, g.rows_per_group as u32, g.group_stride as u64);
+    let mut b = f.builder();
+    b.arg(&xv).arg(&shv).arg(&scv).arg(&mut out).arg(&d32).arg(&rpg).arg(&ld);
+    unsafe { b.launch(grid_rows_cols(g.rows, d, 256)) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `h + gate·y`, `h` and `y` contiguous of one shape, `gate` per-group rows in `h`'s dtype; `y`
+/// in `h`'s dtype, or bf16 with an f32 `h`.
+pub(crate) fn gated_add(h: &Tensor, gate: &Tensor, y: &Tensor, g: GroupRows) -> Result<Tensor> {
+    match (h.dtype(), y.dtype()) {
+        (DType::F32, DType::F32) => gated_add_t::<f32, f32>(h, gate, y, g, "gated_add_f32"),
+        (DType::BF16, DType::BF16) => gated_add_t::<bf16, bf16>(h, gate, y, g, "gated_add_bf16"),
+        (DType::F32, DType::BF16) => gated_add_t::<f32, bf16>(h, gate, y, g, "gated_add_f32_bf16"),
+        (a, b) => bail!("gated_add kernel: {a:?} + {b:?} not built"),
+    }
+}
+
+fn gated_add_t<T: CudaDType + DeviceRepr, V: CudaDType + DeviceRepr>(
+    h: &Tensor,
+    gate: &Tensor,
+    y: &Tensor,
+    g: GroupRows,
+    name: &str,
+) -> Result<Tensor> {
+    let dev = cuda_device(h)?;
+    let d = h.dim(candle_core::D::Minus1)?;
+    let (hs, hl) = h.storage_and_layout();
+    let (gs, gl) = gate.storage_and_layout();
+    let (ys, yl) = y.storage_and_layout();
+    let (hv, gv, yv) = (view::<T>(&hs, hl)?, view::<T>(&gs, gl)?, view::<V>(&ys, yl)?);
+    let mut out = unsafe { dev.alloc::<T>(g.rows * d)? };
+    let f = dev.get_or_load_custom_func(name, ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let (d32, rpg, ld) = (d as u32, g.rows_per_group as u32, g.group_stride as u64);
+    let mut b = f.builder();
+    b.arg(&hv).arg(&gv).arg(&yv).arg(&mut out).arg(&d32).arg(&rpg).arg(&ld);
+    unsafe { b.launch(grid_rows_cols(g.rows, d, 256)) }.w()?;
+    Ok(wrap(out, &dev, h.shape().clone()))
+}
+
+/// `act(x + bias)`: `x` contiguous `[.., N]`, `bias` `[N]` contiguous, one dtype; `act` 0 none,
+/// 1 GELU (erf), 2 GELU (tanh), 3 SiLU.
+pub(crate) fn bias_act(x: &Tensor, bias: &Tensor, act: u32) -> Result<Tensor> {
+    by_dtype!(x.dtype(), bias_act_t(x, bias, act))
+}
+
+fn bias_act_t<T: CudaDType + DeviceRepr>(x: &Tensor, bias: &Tensor, act: u32) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let d = x.dim(candle_core::D::Minus1)?;
+    let rows = x.elem_count() / d.max(1);
+    let (xs, xl) = x.storage_and_layout();
+    let (bs, bl) = bias.storage_and_layout();
+    let (xv, bv) = (view::<T>(&xs, xl)?, view::<T>(&bs, bl)?);
+    let mut out = unsafe { dev.alloc::<T>(rows * d)? };
+    let f =
+        dev.get_or_load_custom_func(&format!("bias_act_{}", suffix(x.dtype())?), ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let d32 = d as u32;
+    let mut b = f.builder();
+    b.arg(&xv).arg(&bv).arg(&mut out).arg(&d32).arg(&act);
+    unsafe { b.launch(grid_rows_cols(rows, d, 256)) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// RoPE of `x` `[.., N, d]` (contiguous) with f32 `cos`/`sin` `[N, d/2]` (contiguous);
+/// `interleaved` pairs (2j, 2j+1), else (j, j + d/2). f32 math, result in `x`'s dtype.
+pub(crate) fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, interleaved: bool) -> Result<Tensor> {
+    by_dtype!(x.dtype(), rope_t(x, cos, sin, interleaved))
+}
+
+fn rope_t<T: CudaDType + DeviceRepr>(x: &Tensor, cos: &Tensor, sin: &Tensor, interleaved: bool) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let dims = x.dims();
+    let (n, d) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+    let rows = x.elem_count() / d.max(1);
+    let (xs, xl) = x.storage_and_layout();
+    let (cs, cl) = cos.storage_and_layout();
+    let (ss, sl) = sin.storage_and_layout();
+    let (xv, cv, sv) = (view::<T>(&xs, xl)?, view::<f32>(&cs, cl)?, view::<f32>(&ss, sl)?);
+    let mut out = unsafe { dev.alloc::<T>(rows * d)? };
+    let f =
+        dev.get_or_load_custom_func(&format!("rope_{}", suffix(x.dtype())?), ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let (n32, d32, pairing) = (n as u32, d as u32, u32::from(interleaved));
+    let mut b = f.builder();
+    b.arg(&xv).arg(&cv).arg(&sv).arg(&mut out).arg(&n32).arg(&d32).arg(&pairing);
+    unsafe { b.launch(grid_rows_cols(rows, d / 2, 128)) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `softmax(logits·scale + mask)` over the last dim, f32 inside, result in the logits' dtype;
+/// `logits` contiguous `[.., Nq, Nk]`, `mask` f32 `[Nq, Nk]` contiguous.
+pub(crate) fn softmax(logits: &Tensor, mask: Option<&Tensor>, scale: f32) -> Result<Tensor> {
+    by_dtype!(logits.dtype(), softmax_t(logits, mask, scale))
+}
+
+fn softmax_t<T: CudaDType + DeviceRepr>(logits: &Tensor, mask: Option<&Tensor>, scale: f32) -> Result<Tensor> {
+    let dev = cuda_device(logits)?;
+    let dims = logits.dims();
+    let (nq, nk) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+    let rows = logits.elem_count() / nk.max(1);
+    let (xs, xl) = logits.storage_and_layout();
+    let xv = view::<T>(&xs, xl)?;
+    let ms = mask.map(|m| m.storage_and_layout());
+    let mv = match &ms {
+        Some((s, l)) => Some(view::<f32>(s, l)?),
+        None => None,
+    };
+    let mut out = unsafe { dev.alloc::<T>(rows * nk)? };
+    let f = dev.get_or_load_custom_func(
+        &format!("softmax_{}", suffix(logits.dtype())?),
+        ELEMENTWISE_MODULE,
+        ELEMENTWISE_PTX,
+    )?;
+    let (nk32, nq32, has_mask) = (nk as u32, nq as u32, i32::from(mask.is_some()));
+    let mut b = f.builder();
+    b.arg(&xv);
+    match &mv {
+        Some(v) => b.arg(v),
+        None => b.arg(&xv),
+    };
+    b.arg(&mut out).arg(&nk32).arg(&nq32).arg(&has_mask).arg(&scale);
+    let cfg = LaunchConfig { grid_dim: (rows as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(wrap(out, &dev, logits.shape().clone()))
+}
+
+/// Fused attention of bf16 `q` `[B, H, Nq, D]`, `k`/`v` `[B, H, Nk, D]` (head dim contiguous,
+/// any other strides), D ∈ [`FLASH_HEAD_DIMS`], optional additive f32 `mask` `[Nq, Nk]` (last
+/// dim contiguous). Returns `[B, H, Nq, D]` as a transposed view of a contiguous `[B, Nq, H, D]`.
+pub(crate) fn flash_attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let dev = cuda_device(q)?;
+    let (b, h, nq, d) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let (sq, sk, sv) = (q.layout().stride(), k.layout().stride(), v.layout().stride());
+    let (qs, ql) = q.storage_and_layout();
+    let (ks, kl) = k.storage_and_layout();
+    let (vs, vl) = v.storage_and_layout();
+    let (qv, kv, vv) = (view::<bf16>(&qs, ql)?, view::<bf16>(&ks, kl)?, view::<bf16>(&vs, vl)?);
+    let ms = mask.map(|m| m.storage_and_layout());
+    let mv = match &ms {
+        Some((s, l)) => Some(view::<f32>(s, l)?),
+        None => None,
+    };
+    let mask_ld = mask.map_or(0i64, |m| m.layout().stride()[0] as i64);
+    let mut out = unsafe { dev.alloc::<bf16>(b * nq * h * d)? };
+    let f = dev.get_or_load_custom_func(&format!("flash_attn_bf16_d{d}"), FLASH_MODULE, FLASH_PTX)?;
+    let (nq32, nk32, h32) = (nq as i32, nk as i32, h as i32);
+    let st = |s: &[usize], i: usize| s[i] as i64;
+    let (sqb, sqh, sqn) = (st(sq, 0), st(sq, 1), st(sq, 2));
+    let (skb, skh, skn) = (st(sk, 0), st(sk, 1), st(sk, 2));
+    let (svb, svh, svn) = (st(sv, 0), st(sv, 1), st(sv, 2));
+    let has_mask = i32::from(mask.is_some());
+    let scale_log2 = (scale * std::f64::consts::LOG2_E) as f32;
+    let mut bld = f.builder();
+    bld.arg(&qv).arg(&kv).arg(&vv);
+    match &mv {
+        Some(m) => bld.arg(m),
+        None => bld.arg(&qv),
+    };
+    bld.arg(&mut out).arg(&nq32).arg(&nk32).arg(&h32);
+    bld.arg(&sqb).arg(&sqh).arg(&sqn).arg(&skb).arg(&skh).arg(&skn).arg(&svb).arg(&svh).arg(&svn);
+    bld.arg(&mask_ld).arg(&has_mask).arg(&scale_log2);
+    let cfg = LaunchConfig {
+        grid_dim: (nq.div_ceil(64) as u32, h as u32, b as u32),
+        block_dim: (128, 1, 1),
+        shared_mem_bytes: 0,
+    };
+    unsafe { bld.launch(cfg) }.w()?;
+    wrap(out, &dev, (b, nq, h, d)).transpose(1, 2)
+}
+
+/// Enqueues a kernel that keeps the GPU busy for `ns` nanoseconds (profiling helper).
+pub fn spin(device: &Device, ns: u64) -> Result<()> {
+    let Device::Cuda(dev) = device else { return Ok(()) };
+    let f = dev.get_or_load_custom_func("spin_ns", ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let mut b = f.builder();
+    b.arg(&ns);
+    let cfg = LaunchConfig { grid_dim: (1, 1, 1), block_dim: (1, 1, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(())
+}
+
+/// RMSNorm (per head: `w` `[d]`; across heads: `w` `[H·d]`) then optional RoPE (f32 `cos`/`sin`
+/// `[N, d/2]`, `interleaved` or halves) of a contiguous projection output `x` `[B, N, H·d]`;
+/// returns the same layout. d ∈ {32, 64, 128, 256}, H ≤ 32.
+pub(crate) fn qk_norm_rope(
+    x: &Tensor,
+    heads: usize,
+    w: &Tensor,
+    eps: f32,
+    rope: Option<(&Tensor, &Tensor, bool)>,
+) -> Result<Tensor> {
+    let name = match (x.dtype(), w.dtype()) {
+        (DType::F32, DType::F32) => "qk_norm_rope_f32_f32",
+        (DType::BF16, DType::F32) => "qk_norm_rope_bf16_f32",
+        (DType::BF16, DType::BF16) => "qk_norm_rope_bf16_bf16",
+        (a, b) => bail!("qk_norm_rope kernel: unsupported dtypes {a:?} / {b:?}"),
+    };
+    match (x.dtype(), w.dtype()) {
+        (DType::F32, _) => qk_norm_rope_t::<f32, f32>(x, heads, w, eps, rope, name),
+        (DType::BF16, DType::F32) => qk_norm_rope_t::<bf16, f32>(x, heads, w, eps, rope, name),
+        _ => qk_norm_rope_t::<bf16, bf16>(x, heads, w, eps, rope, name),
+    }
+}
+
+fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
+    x: &Tensor,
+    heads: usize,
+    w: &Tensor,
+    eps: f32,
+    rope: Option<(&Tensor, &Tensor, bool)>,
+    name: &str,
+) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let (b, n, c) = x.dims3()?;
+    let d = c / heads;
+    let (xs, xl) = x.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let (xv, wv) = (view::<T>(&xs, xl)?, view::<W>(&ws, wl)?);
+    let tables = rope.map(|(cos, sin, _)| (cos.storage_and_layout(), sin.storage_and_layout()));
+    let (cv, sv) = match &tables {
+        Some(((cs, cl), (ss, sl))) => (Some(view::<f32>(cs, cl)?), Some(view::<f32>(ss, sl)?)),
+        None => (None, None),
+    };
+    let mut out = unsafe { dev.alloc::<T>(b * n * c)? };
+    let f = dev.get_or_load_custom_func(name, NORM_MODULE, NORM_PTX)?;
+    let full = u32::from(w.elem_count() == c && heads > 1);
+    let mode = match rope {
+        None => 0u32,
+        Some((_, _, false)) => 1,
+        Some((_, _, true)) => 2,
+    };
+    let (n32, h32, d32) = (n as u32, heads as u32, d as u32);
+    let mut bld = f.builder();
+    bld.arg(&xv).arg(&mut out).arg(&wv);
+    match (&cv, &sv) {
+        (Some(cv), Some(sv)) => bld.arg(cv).arg(sv),
+        _ => bld.arg(&wv).arg(&wv),
+    };
+    bld.arg(&n32).arg(&h32).arg(&d32).arg(&full).arg(&mode).arg(&eps);
+    let cfg = LaunchConfig { grid_dim: ((b * n) as u32, 1, 1), block_dim: (128, 1, 1), shared_mem_bytes: 0 };
+    unsafe { bld.launch(cfg) }.w()?;
+    Ok(wrap(out, &dev, (b, n, c)))
+}

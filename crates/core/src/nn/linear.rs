@@ -1,0 +1,45 @@
+//! Linear layers `y = x·Wᵀ (+ b)` with candle-nn's semantics, and the fused bias (+ activation)
+//! epilogue on CUDA.
+
+use candle_core::{Module, Result, Tensor};
+
+use super::Activation;
+use crate::profile::{self, Op};
+
+/// `x·Wᵀ + b` over the last dim, `W` `[out, in]`: exactly [`candle_nn::Linear::forward`] on the
+/// CPU; on CUDA a bias-free GEMM followed by one fused bias-add kernel (candle's broadcast add
+/// runs at a tenth of the memory bandwidth).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    linear_act(x, weight, bias, None)
+}
+
+/// `act(x·Wᵀ + b)`: [`linear`] then `act` on the CPU; bias and activation in one pass after
+/// the GEMM on CUDA.
+pub fn linear_act(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, act: Option<Activation>) -> Result<Tensor> {
+    let _p = profile::scope(Op::Linear, x);
+    #[cfg(feature = "cuda")]
+    if let Some(b) = bias {
+        use super::fused::{self, Kernel};
+        let dt = x.dtype();
+        if fused::applies(Kernel::BiasAct, x)
+            && fused::kernel_dtype(dt)
+            && weight.dtype() == dt
+            && b.dtype() == dt
+            && b.dims() == [weight.dim(0)?]
+        {
+            let y = candle_nn::Linear::new(weight.clone(), None).forward(x)?;
+            let code = match act {
+                None => 0,
+                Some(Activation::GeluErf) => 1,
+                Some(Activation::GeluTanh) => 2,
+                Some(Activation::Silu) => 3,
+            };
+            return super::cuda_kernels::bias_act(&y.contiguous()?, &b.contiguous()?, code);
+        }
+    }
+    let y = candle_nn::Linear::new(weight.clone(), bias.cloned()).forward(x)?;
+    match act {
+        Some(a) => a.forward(&y),
+        None => Ok(y),
+    }
+}

@@ -1,0 +1,258 @@
+// Fused attention forward (FlashAttention-2 style): O = softmax(Q·Kᵀ·scale + mask)·V per (batch, head).
+//
+// bf16 Q/K/V/O, f32 accumulation (mma.sync m16n8k16), online softmax in f32 (base-2 exponent).
+// Q [B,H,Nq,D], K/V [B,H,Nk,D] with arbitrary batch/head/token strides (elements) and the head
+// dim contiguous. O is written as [B,Nq,H,D] contiguous, i.e. heads already merged: the caller
+// views it as [B,H,Nq,D] through a transpose and `merge_heads` becomes a free reshape.
+// Optional additive f32 mask [Nq,Nk] (row stride `mask_ld`), shared by every batch and head.
+//
+// Tiling: one block of 4 warps per 64 query rows (16 per warp); K/V tiles of 64 keys in shared
+// memory (XOR-swizzled 16-byte chunks, conflict-free ldmatrix), loaded with cp.async so the load
+// of K_{j+1} overlaps P·V_j and the load of V_{j+1} overlaps Q·K_{j+1}ᵀ. Rows past Nq/Nk are
+// zero-filled and their logits set to −∞. A row whose keys are all masked returns 0.
+#include <cuda_bf16.h>
+#include <stdint.h>
+
+namespace {
+
+constexpr int BM = 64;
+constexpr int BN = 64;
+constexpr int THREADS = 128;
+
+__device__ __forceinline__ uint32_t smem_addr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+__device__ __forceinline__ void cp_async16(uint32_t dst, const void* src, bool valid) {
+  const int n = valid ? 16 : 0;
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(dst), "l"(src), "r"(n));
+}
+__device__ __forceinline__ void cp_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_wait() {
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+}
+
+__device__ __forceinline__ void ldsm_x4(uint32_t addr, uint32_t& r0, uint32_t& r1, uint32_t& r2, uint32_t& r3) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+               : "r"(addr));
+}
+__device__ __forceinline__ void ldsm_x4_t(uint32_t addr, uint32_t& r0, uint32_t& r1, uint32_t& r2, uint32_t& r3) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+               : "r"(addr));
+}
+
+__device__ __forceinline__ void mma_bf16(float* c, const uint32_t* a, uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, "
+      "{%0,%1,%2,%3};\n"
+      : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+__device__ __forceinline__ float fast_exp2(float x) {
+  float y;
+  asm("ex2.approx.ftz.f32 %0, %1;\n" : "=f"(y) : "f"(x));
+  return y;
+}
+
+__device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
+  __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
+  return *reinterpret_cast<uint32_t*>(&v);
+}
+
+// Element offset of 16-byte chunk `ch` of row `row` in a [rows][D] bf16 tile.
+template <int D>
+__device__ __forceinline__ int swz(int row, int ch) {
+  constexpr int CH = D / 8;
+  constexpr int MASK = CH >= 8 ? 7 : CH - 1;
+  return row * D + ((ch ^ (row & MASK)) << 3);
+}
+
+// Async load of rows [r0, r0+64) of a [N, D] matrix (row stride `ld` elements) into a tile.
+template <int D>
+__device__ __forceinline__ void load_tile(__nv_bfloat16* tile, const __nv_bfloat16* g, long long ld, int r0, int n) {
+  constexpr int CH = D / 8;
+#pragma unroll
+  for (int i = threadIdx.x; i < BM * CH; i += THREADS) {
+    const int row = i / CH, ch = i % CH;
+    const bool valid = r0 + row < n;
+    const __nv_bfloat16* src = valid ? g + (long long)(r0 + row) * ld + ch * 8 : g;
+    cp_async16(smem_addr(tile + swz<D>(row, ch)), src, valid);
+  }
+}
+
+template <int D>
+__device__ __forceinline__ void flash_fwd(const __nv_bfloat16* __restrict__ q, const __nv_bfloat16* __restrict__ k,
+                                          const __nv_bfloat16* __restrict__ v, const float* __restrict__ mask,
+                                          __nv_bfloat16* __restrict__ o, int nq, int nk, int heads, long long sqb,
+                                          long long sqh, long long sqn, long long skb, long long skh, long long skn,
+                                          long long svb, long long svh, long long svn, long long mask_ld,
+                                          int has_mask, float scale_log2) {
+  constexpr float LOG2E = 1.4426950408889634f;
+  const float NEG_INF = -__int_as_float(0x7f800000);
+  __shared__ __align__(128) __nv_bfloat16 sq[BM * D];
+  __shared__ __align__(128) __nv_bfloat16 sk[BN * D];
+  __shared__ __align__(128) __nv_bfloat16 sv[BN * D];
+
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  const int g = lane / 4, t = lane % 4;
+  const int q0 = blockIdx.x * BM;
+  const int h = blockIdx.y, b = blockIdx.z;
+  const __nv_bfloat16* qb = q + b * sqb + h * sqh;
+  const __nv_bfloat16* kb = k + b * skb + h * skh;
+  const __nv_bfloat16* vb = v + b * svb + h * svh;
+
+  load_tile<D>(sq, qb, sqn, q0, nq);
+  load_tile<D>(sk, kb, skn, 0, nk);
+  cp_commit();
+  load_tile<D>(sv, vb, svn, 0, nk);
+  cp_commit();
+  cp_wait<1>();
+  __syncthreads();
+
+  // Q fragments of this warp's 16 rows, all D/16 k-steps, kept in registers.
+  uint32_t qf[D / 16][4];
+#pragma unroll
+  for (int kk = 0; kk < D / 16; ++kk) {
+    const int row = warp * 16 + (lane % 16);
+    const int ch = kk * 2 + lane / 16;
+    ldsm_x4(smem_addr(sq + swz<D>(row, ch)), qf[kk][0], qf[kk][1], qf[kk][2], qf[kk][3]);
+  }
+
+  float of[D / 8][4];
+#pragma unroll
+  for (int i = 0; i < D / 8; ++i) of[i][0] = of[i][1] = of[i][2] = of[i][3] = 0.f;
+  float m0 = NEG_INF, m1 = NEG_INF, l0 = 0.f, l1 = 0.f;
+  const int qrow0 = q0 + warp * 16 + g;  // rows of c0,c1 (qrow0) and c2,c3 (qrow0 + 8)
+  const int ntiles = (nk + BN - 1) / BN;
+
+  for (int j = 0; j < ntiles; ++j) {
+    const int k0 = j * BN;
+    // S = Q·K_jᵀ (16 × 64 per warp)
+    float sf[BN / 8][4];
+#pragma unroll
+    for (int i = 0; i < BN / 8; ++i) sf[i][0] = sf[i][1] = sf[i][2] = sf[i][3] = 0.f;
+#pragma unroll
+    for (int kk = 0; kk < D / 16; ++kk) {
+#pragma unroll
+      for (int nt = 0; nt < BN / 8; nt += 2) {
+        const int row = nt * 8 + (lane % 8) + (lane / 16) * 8;
+        const int ch = kk * 2 + ((lane / 8) % 2);
+        uint32_t r0, r1, r2, r3;
+        ldsm_x4(smem_addr(sk + swz<D>(row, ch)), r0, r1, r2, r3);
+        mma_bf16(sf[nt], qf[kk], r0, r1);
+        mma_bf16(sf[nt + 1], qf[kk], r2, r3);
+      }
+    }
+    // scale, mask, running max
+    float mx0 = NEG_INF, mx1 = NEG_INF;
+#pragma unroll
+    for (int nt = 0; nt < BN / 8; ++nt) {
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int key = k0 + nt * 8 + 2 * t + (e & 1);
+        const int qrow = qrow0 + (e >= 2 ? 8 : 0);
+        float s = sf[nt][e] * scale_log2;
+        if (key >= nk) {
+          s = NEG_INF;
+        } else if (has_mask && qrow < nq) {
+          s += mask[(long long)qrow * mask_ld + key] * LOG2E;
+        }
+        sf[nt][e] = s;
+      }
+      mx0 = fmaxf(mx0, fmaxf(sf[nt][0], sf[nt][1]));
+      mx1 = fmaxf(mx1, fmaxf(sf[nt][2], sf[nt][3]));
+    }
+    mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, 1));
+    mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, 2));
+    mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, 1));
+    mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, 2));
+    const float mn0 = fmaxf(m0, mx0), mn1 = fmaxf(m1, mx1);
+    const float mu0 = mn0 == NEG_INF ? 0.f : mn0, mu1 = mn1 == NEG_INF ? 0.f : mn1;
+    const float a0 = fast_exp2(m0 - mu0), a1 = fast_exp2(m1 - mu1);
+    m0 = mn0;
+    m1 = mn1;
+    float ps0 = 0.f, ps1 = 0.f;
+    uint32_t pa[BN / 16][4];
+#pragma unroll
+    for (int nt = 0; nt < BN / 8; ++nt) {
+      const float p0 = fast_exp2(sf[nt][0] - mu0), p1 = fast_exp2(sf[nt][1] - mu0);
+      const float p2 = fast_exp2(sf[nt][2] - mu1), p3 = fast_exp2(sf[nt][3] - mu1);
+      ps0 += p0 + p1;
+      ps1 += p2 + p3;
+      // C fragment of key tile nt → A fragment of key step nt/2 (registers 0,1 or 2,3)
+      pa[nt / 2][(nt % 2) * 2 + 0] = pack_bf16(p0, p1);
+      pa[nt / 2][(nt % 2) * 2 + 1] = pack_bf16(p2, p3);
+    }
+    l0 = l0 * a0 + ps0;
+    l1 = l1 * a1 + ps1;
+#pragma unroll
+    for (int i = 0; i < D / 8; ++i) {
+      of[i][0] *= a0;
+      of[i][1] *= a0;
+      of[i][2] *= a1;
+      of[i][3] *= a1;
+    }
+
+    cp_wait<0>();  // V_j has landed
+    __syncthreads();  // ... and every warp is done with K_j
+    if (j + 1 < ntiles) load_tile<D>(sk, kb, skn, k0 + BN, nk);
+    cp_commit();
+    // O += P·V_j
+#pragma unroll
+    for (int kk = 0; kk < BN / 16; ++kk) {
+#pragma unroll
+      for (int dt = 0; dt < D / 8; dt += 2) {
+        const int row = kk * 16 + (lane % 8) + ((lane / 8) % 2) * 8;
+        const int ch = dt + lane / 16;
+        uint32_t r0, r1, r2, r3;
+        ldsm_x4_t(smem_addr(sv + swz<D>(row, ch)), r0, r1, r2, r3);
+        mma_bf16(of[dt], pa[kk], r0, r1);
+        mma_bf16(of[dt + 1], pa[kk], r2, r3);
+      }
+    }
+    __syncthreads();  // every warp is done with V_j
+    if (j + 1 < ntiles) load_tile<D>(sv, vb, svn, k0 + BN, nk);
+    cp_commit();
+    cp_wait<1>();  // K_{j+1} has landed
+    __syncthreads();
+  }
+
+  l0 += __shfl_xor_sync(0xffffffff, l0, 1);
+  l0 += __shfl_xor_sync(0xffffffff, l0, 2);
+  l1 += __shfl_xor_sync(0xffffffff, l1, 1);
+  l1 += __shfl_xor_sync(0xffffffff, l1, 2);
+  const float inv0 = l0 > 0.f ? 1.f / l0 : 0.f, inv1 = l1 > 0.f ? 1.f / l1 : 0.f;
+  // O [B, Nq, H, D]
+  const long long on = (long long)heads * D;
+  __nv_bfloat16* ob = o + (long long)b * nq * on + (long long)h * D;
+#pragma unroll
+  for (int dt = 0; dt < D / 8; ++dt) {
+    const int d = dt * 8 + 2 * t;
+    if (qrow0 < nq) {
+      *reinterpret_cast<__nv_bfloat162*>(ob + qrow0 * on + d) = __floats2bfloat162_rn(of[dt][0] * inv0, of[dt][1] * inv0);
+    }
+    if (qrow0 + 8 < nq) {
+      *reinterpret_cast<__nv_bfloat162*>(ob + (qrow0 + 8) * on + d) =
+          __floats2bfloat162_rn(of[dt][2] * inv1, of[dt][3] * inv1);
+    }
+  }
+}
+
+}  // namespace
+
+#define FLASH_ENTRY(D)                                                                                                 \
+  extern "C" __global__ void __launch_bounds__(THREADS) flash_attn_bf16_d##D(                                          \
+      const __nv_bfloat16* q, const __nv_bfloat16* k, const __nv_bfloat16* v, const float* mask, __nv_bfloat16* o,     \
+      int nq, int nk, int heads, long long sqb, long long sqh, long long sqn, long long skb, long long skh,            \
+      long long skn, long long svb, long long svh, long long svn, long long mask_ld, int has_mask, float scale_log2) { \
+    flash_fwd<D>(q, k, v, mask, o, nq, nk, heads, sqb, sqh, sqn, skb, skh, skn, svb, svh, svn, mask_ld, has_mask,      \
+                 scale_log2);                                                                                           \
+  }
+
+FLASH_ENTRY(32)
+FLASH_ENTRY(64)
+FLASH_ENTRY(128)
