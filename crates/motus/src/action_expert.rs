@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{layer_norm, modulate};
+use wamachine_core::nn::layer_norm_modulate;
 
 use crate::config::Config;
 use crate::nn::{Ffn, HeadSpace, Linear, Mlp3, TimeCond, TimeEmbedding};
@@ -134,7 +134,7 @@ impl Decoder {
 
     fn forward(&self, h: &Tensor, time: &TimeCond) -> Result<Tensor> {
         let m = self.modulation.broadcast_add(&time.embedding().unsqueeze(1)?)?.chunk(2, 1)?;
-        let x = modulate(&layer_norm(&h.to_dtype(DType::F32)?, self.eps)?, &m[0], &m[1])?;
+        let x = layer_norm_modulate(&h.to_dtype(DType::F32)?, &m[0], &m[1], self.eps)?;
         self.action_head.forward(&x)
     }
 }

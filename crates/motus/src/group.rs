@@ -6,7 +6,7 @@
 //! to the weight dtype by the linear layers.
 
 use candle_core::{Module, Result, Tensor};
-use wamachine_core::nn::{attention, gated_add, layer_norm, merge_heads, modulate};
+use wamachine_core::nn::{attention, gated_add, layer_norm, layer_norm_modulate_to, merge_heads};
 
 use crate::action_expert::ActionBlock;
 use crate::condition::Condition;
@@ -77,8 +77,10 @@ impl CoupledGroup<'_> {
         let mv = modulation6(&self.video.modulation, ctx.video())?;
         let ma = modulation6(&self.action.modulation, ctx.action())?;
         // spec §5 step 1 (pre-norms)
-        let xv = modulate(&layer_norm(&h.video, eps_v)?, &mv[0], &mv[1])?;
-        let xa = modulate(&layer_norm(&h.action, eps_a)?, &ma[0], &ma[1])?;
+        // sub-layer inputs straight in the GEMM dtype (the linears would cast them)
+        let wdt = self.video.self_attn.o.weight().dtype();
+        let xv = layer_norm_modulate_to(&h.video, &mv[0], &mv[1], eps_v, wdt)?;
+        let xa = layer_norm_modulate_to(&h.action, &ma[0], &ma[1], eps_a, wdt)?;
         let xu = layer_norm(&h.und, eps_u)?;
         // spec §5 step 2 (per-stream q/k/v in the shared head space)
         let (qv, kv, vv) = self.video.self_attn.qkv(&xv, cond.rope())?;
@@ -98,8 +100,9 @@ impl CoupledGroup<'_> {
         let oa = merge_heads(&o.narrow(2, lv, la)?)?;
         let ou = merge_heads(&o.narrow(2, lv + la, lu)?)?;
         // spec §5 step 4 (attention residuals; und has no gate)
-        let video = gated_add(&h.video, &mv[2], &self.video.self_attn.o.forward(&ov)?.to_dtype(h.video.dtype())?)?;
-        let action = gated_add(&h.action, &ma[2], &self.action.attn.o.forward(&oa)?.to_dtype(h.action.dtype())?)?;
+        // (gated_add casts the sub-layer output to the stream dtype)
+        let video = gated_add(&h.video, &mv[2], &self.video.self_attn.o.forward(&ov)?)?;
+        let action = gated_add(&h.action, &ma[2], &self.action.attn.o.forward(&oa)?)?;
         let und = (&h.und + self.und.attn.o.forward(&ou)?.to_dtype(h.und.dtype())?)?;
         tap.record(l, Probe::VideoPostAttn, &video)?;
         tap.record(l, Probe::ActionPostAttn, &action)?;
@@ -110,10 +113,10 @@ impl CoupledGroup<'_> {
         let video = (&video + cross.to_dtype(video.dtype())?)?;
         tap.record(l, Probe::VideoPostCross, &video)?;
         // spec §5 step 6 (FFNs)
-        let fv = self.video.ffn.forward(&modulate(&layer_norm(&video, eps_v)?, &mv[3], &mv[4])?)?;
-        let video = gated_add(&video, &mv[5], &fv.to_dtype(video.dtype())?)?;
-        let fa = self.action.ffn.forward(&modulate(&layer_norm(&action, eps_a)?, &ma[3], &ma[4])?)?;
-        let action = gated_add(&action, &ma[5], &fa.to_dtype(action.dtype())?)?;
+        let fv = self.video.ffn.forward(&layer_norm_modulate_to(&video, &mv[3], &mv[4], eps_v, wdt)?)?;
+        let video = gated_add(&video, &mv[5], &fv)?;
+        let fa = self.action.ffn.forward(&layer_norm_modulate_to(&action, &ma[3], &ma[4], eps_a, wdt)?)?;
+        let action = gated_add(&action, &ma[5], &fa)?;
         let fu = self.und.ffn.forward(&layer_norm(&und, eps_u)?)?;
         let und = (&und + fu.to_dtype(und.dtype())?)?;
         Ok(Streams { video, action, und })

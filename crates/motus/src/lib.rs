@@ -40,6 +40,7 @@ pub mod load;
 pub mod model;
 mod nn;
 pub mod sampler;
+pub mod stateful;
 pub mod und_expert;
 pub mod verify;
 pub mod vlm;

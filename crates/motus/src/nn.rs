@@ -33,9 +33,19 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// `act(x Wᵀ + b)`, bias and activation fused on CUDA.
+    pub(crate) fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
+        let w = self.inner.weight();
+        wamachine_core::nn::linear_act(&x.to_dtype(w.dtype())?, w, self.inner.bias(), Some(act))
+    }
+}
+
 impl Module for Linear {
+    /// [`wamachine_core::nn::linear`]: candle-nn's linear on the CPU, a fused bias add on CUDA.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.inner.forward(&x.to_dtype(self.inner.weight().dtype())?)
+        let w = self.inner.weight();
+        wamachine_core::nn::linear(&x.to_dtype(w.dtype())?, w, self.inner.bias())
     }
 }
 
@@ -81,7 +91,7 @@ impl Ffn {
 
 impl Module for Ffn {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.l2.forward(&Activation::GeluTanh.forward(&self.l0.forward(x)?)?)
+        self.l2.forward(&self.l0.forward_act(x, Activation::GeluTanh)?)
     }
 }
 

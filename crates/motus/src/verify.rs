@@ -1,11 +1,14 @@
 //! `verify`: every golden tensor of `tests/golden/motus` this crate computes, checked against
 //! the official code's values (CONVENTIONS.md tolerances).
 //!
-//! Supported rows: the adapter (`vlm.last_hidden` → `und.h.0`), the text context and group-0
-//! cross K/V, the time embeddings, every stream after every coupled group and inside it
-//! (`*.post_attn.l`, `video.post_cross.l`, `dbg.l0.*`), the outputs, the schedules and the
-//! 10-step inference. Not supported: `vlm.*` (Qwen3-VL itself, a later issue) and the inputs
-//! (`in.*`, `infer.noise_*`, `infer.first_frame`), which are not computations.
+//! Supported rows: the VLM stage (`vlm.*`: Qwen3-VL from `wamachine-qwen3vl` on the recorded
+//! processor output `in.vlm.*`, weights from the checkpoint's `vlm_model.*`), the adapter
+//! (`vlm.last_hidden` → `und.h.0`), the text context and group-0 cross K/V, the time embeddings,
+//! every stream after every coupled group and inside it (`*.post_attn.l`, `video.post_cross.l`,
+//! `dbg.l0.*`), the outputs, the schedules and the 10-step inference. Each stage is fed the
+//! golden output of the stage before it (the adapter reads the golden `vlm.last_hidden`). The
+//! inputs (`in.*`, `infer.noise_*`, `infer.first_frame`) are marked as inputs: nothing is left
+//! unsupported.
 
 use std::sync::Arc;
 
@@ -20,7 +23,9 @@ use crate::group::{Probe, Tap};
 use crate::load::load;
 use crate::model::MotusInput;
 use crate::sampler::MotusSolver;
-use crate::vlm::VlmFeatures;
+use crate::vlm::{load_vlm, VlmFeatures};
+use wamachine_qwen3vl::verify::{check_forward, RowNames};
+use wamachine_qwen3vl::{Grid, Inputs, InvFreq, Probe as VlmProbe};
 
 /// Checkpoint files of a golden folder, in order of preference: the official DeepSpeed layout,
 /// then the de-duplicated canonical safetensors.
@@ -38,6 +43,24 @@ pub fn verify(golden: &Golden, report: &mut Report) -> Result<(), VerifyError> {
     let model = load(&cfg, &path, DType::F32, &Device::Cpu)?;
     let get = |name: &str| golden.tensor(name).cloned();
     use Kind::{SingleCall, Trajectory};
+
+    // VLM stage: Qwen3-VL on the recorded processor output
+    let qwen = golden
+        .config()
+        .get("qwen3vl_config_json")
+        .ok_or_else(|| VerifyError::Config("no `qwen3vl_config_json`".into()))?;
+    // the official model holds its rotary frequencies in bf16 (built in bf16, cast to f32)
+    let vlm_cfg = wamachine_qwen3vl::Config::from_hf_json(qwen)
+        .map_err(|e| VerifyError::Config(format!("qwen3vl_config_json: {e}")))?
+        .with_inv_freq(InvFreq::Bf16);
+    let vlm_model = load_vlm(&vlm_cfg, &path, DType::F32, &Device::Cpu)?;
+    let vlm_inputs = Inputs {
+        input_ids: get("in.vlm.input_ids")?,
+        attention_mask: Some(get("in.vlm.attention_mask")?),
+        pixel_values: Some(get("in.vlm.pixel_values")?),
+        image_grid_thw: Grid::from_tensor(&get("in.vlm.image_grid_thw")?)?,
+    };
+    check_forward(golden, report, &vlm_model, &vlm_inputs, &VLM_ROWS)?;
 
     // VLM stage output → adapter → und stream before group 0
     let vlm = VlmFeatures::new(get("vlm.last_hidden")?)?;
@@ -120,8 +143,33 @@ pub fn verify(golden: &Golden, report: &mut Report) -> Result<(), VerifyError> {
     report.check(golden, &format!("infer.video_latent.{n}"), &video, Trajectory)?;
     report.check(golden, &format!("infer.action_latent.{n}"), &actions, Trajectory)?;
     report.check(golden, "infer.actions", &actions, Trajectory)?;
+    // what was fed rather than computed (`vlm.last_hidden` stays with the VLM's own rows)
+    for name in ["in.t5_emb", "in.video_latent", "in.state", "in.cond_latent", "in.t_scaled", "in.action_latent"] {
+        report.input(golden, name)?;
+    }
+    for name in ["in.vlm.input_ids", "in.vlm.attention_mask", "in.vlm.pixel_values", "in.vlm.image_grid_thw"] {
+        report.input(golden, name)?;
+    }
+    // the first frame only reaches the (stubbed) VAE encoder, whose output `in.cond_latent` is fed
+    for name in ["infer.noise_video", "infer.noise_action", "infer.first_frame"] {
+        report.input(golden, name)?;
+    }
     Ok(())
 }
+
+/// The golden names of the VLM stage (rows the goldens do not record are skipped).
+const VLM_ROWS: RowNames = RowNames {
+    position_ids: "vlm.position_ids",
+    rope_deltas: "vlm.rope_deltas",
+    visual_pos_mask: "vlm.visual_pos_mask",
+    last_hidden: "vlm.last_hidden",
+    probe: |p| match p {
+        VlmProbe::ImageEmbeds => "vlm.image_embeds".into(),
+        VlmProbe::Deepstack(j) => format!("vlm.deepstack.{j}"),
+        VlmProbe::InputsEmbeds => "vlm.inputs_embeds".into(),
+        other => format!("vlm.unrecorded.{other:?}"),
+    },
+};
 
 /// σ per stage (with the final 0), the Euler step sizes and optionally `1000·σ` for every σ.
 fn check_schedule(

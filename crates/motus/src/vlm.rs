@@ -7,10 +7,12 @@
 //! same result; computing it once is exact.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 use wamachine_core::checkpoint::{Checkpoint, CheckpointError};
+use wamachine_qwen3vl::{Grid, Inputs, Qwen3VL, LM_HEAD_SKIP};
 
 use crate::config::ConfigError;
 
@@ -37,6 +39,35 @@ pub struct VlmPrompt {
 pub trait VisionLanguageEncoder {
     /// `hidden_states[-1]` of the language model (= the output of its final RMSNorm).
     fn encode(&self, prompt: &VlmPrompt) -> Result<VlmFeatures>;
+}
+
+/// The Rust Qwen3-VL (crate `wamachine-qwen3vl`) as Motus's encoder.
+impl VisionLanguageEncoder for Qwen3VL {
+    fn encode(&self, prompt: &VlmPrompt) -> Result<VlmFeatures> {
+        let inputs = Inputs {
+            input_ids: prompt.input_ids.clone(),
+            attention_mask: Some(prompt.attention_mask.clone()),
+            pixel_values: Some(prompt.pixel_values.clone()),
+            image_grid_thw: Grid::from_tensor(&prompt.image_grid_thw)?,
+        };
+        VlmFeatures::new(self.forward(&inputs)?)
+    }
+}
+
+/// Loads the Qwen3-VL stored under [`VLM_PREFIX`] of a Motus checkpoint (the official torch file
+/// or the canonical safetensors) strictly, in `dtype` on `device`. `cfg` is the full Qwen3-VL
+/// config (HF `config.json`; [`VlmConfig`] holds only the sizes); the official Motus numerics
+/// use bf16-rounded rotary frequencies (`wamachine_qwen3vl::Config::motus_vlm`,
+/// `with_inv_freq(InvFreq::Bf16)`).
+pub fn load_vlm(
+    cfg: &wamachine_qwen3vl::Config,
+    path: impl AsRef<Path>,
+    dtype: DType,
+    device: &Device,
+) -> std::result::Result<Qwen3VL, CheckpointError> {
+    let raw = Checkpoint::open(path.as_ref())?;
+    let keymap = crate::load::key_map(raw.format()).select(VLM_PREFIX).skip(LM_HEAD_SKIP.0, LM_HEAD_SKIP.1);
+    wamachine_qwen3vl::load_from(&raw.map(&keymap)?, cfg, dtype, device)
 }
 
 /// The VLM's last hidden state `[B, L_u, hidden]` (spec §2.4).

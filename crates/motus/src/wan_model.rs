@@ -4,8 +4,8 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
-    layer_norm, merge_heads, modulate, patchify, split_heads, unpatchify, Activation, KvCache, LayerNorm, Patch,
-    RmsNorm, RopeTable,
+    layer_norm_modulate, merge_heads, norm_rope_heads, patchify, split_heads_lazy, unpatchify, Activation, KvCache,
+    LayerNorm, Patch, RmsNorm, RopeTable,
 };
 
 use crate::config::Config;
@@ -175,10 +175,10 @@ impl SelfAttention {
     /// `Q_v = RoPE(split(RMS(W_q x + b_q)))`, `K_v` likewise, `V_v = split(W_v x + b_v)`, each
     /// `[B, heads, L_v, d]`. The rotation runs in f32 (spec §7.1) and is cast back.
     pub(crate) fn qkv(&self, x: &Tensor, rope: &RopeTable) -> Result<(Tensor, Tensor, Tensor)> {
-        let rotate = |t: Tensor| -> Result<Tensor> { rope.apply(&t.to_dtype(DType::F32)?)?.to_dtype(t.dtype()) };
-        let q = rotate(split_heads(&self.norm_q.forward(&self.q.forward(x)?)?, self.heads)?)?;
-        let k = rotate(split_heads(&self.norm_k.forward(&self.k.forward(x)?)?, self.heads)?)?;
-        let v = split_heads(&self.v.forward(x)?, self.heads)?;
+        let x = &x.to_dtype(self.q.weight().dtype())?; // cast once for the three projections
+        let q = norm_rope_heads(&self.q.forward(x)?, self.heads, &self.norm_q, Some(rope))?;
+        let k = norm_rope_heads(&self.k.forward(x)?, self.heads, &self.norm_k, Some(rope))?;
+        let v = split_heads_lazy(&self.v.forward(x)?, self.heads)?;
         Ok((q, k, v))
     }
 }
@@ -212,14 +212,14 @@ impl CrossAttention {
     /// `k = split(RMS(W_k C + b))`, `v = split(W_v C + b)` `[B, heads, text_len, d]`: invariant
     /// over a replan, built once by [`Motus::text_context`](crate::Motus::text_context).
     pub(crate) fn kv(&self, context: &Tensor) -> Result<KvCache> {
-        let k = split_heads(&self.norm_k.forward(&self.k.forward(context)?)?, self.heads)?;
-        let v = split_heads(&self.v.forward(context)?, self.heads)?;
+        let k = norm_rope_heads(&self.k.forward(context)?, self.heads, &self.norm_k, None)?;
+        let v = split_heads_lazy(&self.v.forward(context)?, self.heads)?;
         Ok(KvCache { k, v })
     }
 
     /// `W_o·attn(RMS(W_q y + b), k, v) + b_o` for `y = norm3(h_v)`; no mask, no RoPE.
     pub(crate) fn forward(&self, y: &Tensor, kv: &KvCache, group: usize, tap: &mut dyn Tap) -> Result<Tensor> {
-        let q = split_heads(&self.norm_q.forward(&self.q.forward(y)?)?, self.heads)?;
+        let q = norm_rope_heads(&self.q.forward(y)?, self.heads, &self.norm_q, None)?;
         tap.record(group, Probe::CrossQ, &q)?;
         let scale = 1.0 / (q.dim(3)? as f64).sqrt();
         let out = wamachine_core::nn::attention(&q, &kv.k, &kv.v, None, scale)?;
@@ -253,7 +253,7 @@ impl Head {
 
     fn forward(&self, h: &Tensor, time: &TimeCond, (f, gh, gw): (usize, usize, usize)) -> Result<Tensor> {
         let m = self.modulation.broadcast_add(&time.embedding().unsqueeze(1)?)?.chunk(2, 1)?;
-        let x = modulate(&layer_norm(&h.to_dtype(DType::F32)?, self.eps)?, &m[0], &m[1])?;
+        let x = layer_norm_modulate(&h.to_dtype(DType::F32)?, &m[0], &m[1], self.eps)?;
         let z = self.head.forward(&x)?;
         let b = z.dim(0)?;
         // token (f, h, w), feature ((kt·ph + kh)·pw + kw)·C + c

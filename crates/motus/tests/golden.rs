@@ -29,18 +29,22 @@ fn verify_passes_every_supported_row() {
         println!("worst {group:<24} {e:.3e} ({name})");
     }
 
-    // the VLM itself (a later issue) and the pure inputs are the only rows left
-    let unsupported: Vec<&str> =
-        report.rows().filter(|(_, r)| r.status == Status::NotSupported).map(|(n, _)| n).collect();
-    let owned_elsewhere = |n: &str| {
-        n.starts_with("vlm.") || n.starts_with("in.") || n.starts_with("infer.noise_") || n == "infer.first_frame"
-    };
-    assert!(unsupported.iter().all(|n| owned_elsewhere(n)), "{unsupported:?}");
-    assert_eq!(unsupported.len(), 20);
-    assert_eq!(report.count(Status::Passed), 105);
-    for must in
-        ["und.h.0", "video.h.4", "action.h.4", "und.h.4", "out.video_velocity", "infer.actions", "dbg.l0.joint_q"]
-    {
+    // every row is computed (the VLM stage by wamachine-qwen3vl) or a recorded input
+    assert_eq!(report.count(Status::NotSupported), 0, "{report}");
+    assert_eq!(report.count(Status::Input), 13);
+    assert_eq!(report.count(Status::Passed), 112);
+    for must in [
+        "vlm.last_hidden",
+        "vlm.position_ids",
+        "vlm.deepstack.1",
+        "und.h.0",
+        "video.h.4",
+        "action.h.4",
+        "und.h.4",
+        "out.video_velocity",
+        "infer.actions",
+        "dbg.l0.joint_q",
+    ] {
         assert_eq!(report.rows().find(|(n, _)| *n == must).unwrap().1.status, Status::Passed, "{must}");
     }
 }

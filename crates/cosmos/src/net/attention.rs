@@ -1,0 +1,229 @@
+//! `self_attn` / `cross_attn`: attention with per-head q/k RMSNorm (spec §3.2).
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+use wamachine_core::nn::{attention, merge_heads, norm_rope_heads, split_heads_lazy, KvCache, RopeTable};
+
+use super::{Linear, RmsNormF32};
+use crate::config::Config;
+
+/// `Attention`: bias-free q/k/v/output projections and RMSNorm on each q and k head.
+/// Self-attention rotates q and k with the 3-D RoPE; cross-attention reads the text keys/values
+/// (no RoPE, no mask), which are constant per replan and cached by [`Attention::context_kv`].
+#[derive(Clone, Debug)]
+pub(crate) struct Attention {
+    q_proj: Linear,
+    q_norm: RmsNormF32,
+    k_proj: Linear,
+    k_norm: RmsNormF32,
+    v_proj: Linear,
+    output_proj: Linear,
+    heads: usize,
+    scale: f64,
+}
+
+impl Attention {
+    /// Queries from the D-wide hidden state, keys/values from a `context_dim`-wide input
+    /// (D for self-attention, the text width for cross-attention).
+    pub(crate) fn new(cfg: &Config, context_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let (d, head_dim) = (cfg.model_channels, cfg.head_dim());
+        Ok(Self {
+            q_proj: Linear::new(d, d, vb.pp("q_proj"))?,
+            q_norm: RmsNormF32::new(head_dim, vb.pp("q_norm"))?,
+            k_proj: Linear::new(context_dim, d, vb.pp("k_proj"))?,
+            k_norm: RmsNormF32::new(head_dim, vb.pp("k_norm"))?,
+            v_proj: Linear::new(context_dim, d, vb.pp("v_proj"))?,
+            output_proj: Linear::new(d, d, vb.pp("output_proj"))?,
+            heads: cfg.num_heads,
+            scale: 1.0 / (head_dim as f64).sqrt(),
+        })
+    }
+
+    /// `[B, N, D]` → heads `[B, H, N, d]` (channel = head·d + j) of `proj(x)`, RMS-normalised.
+    /// (Split → RMS per head, fused into one kernel on CUDA; see `norm_rope_heads`.)
+    fn heads(&self, proj: &Linear, norm: Option<&RmsNormF32>, x: &Tensor) -> Result<Tensor> {
+        let p = proj.forward(x)?;
+        match norm {
+            Some(norm) => norm_rope_heads(&p, self.heads, &norm.0, None),
+            None => split_heads_lazy(&p, self.heads),
+        }
+    }
+
+    /// `softmax(q kᵀ/√d) v` per head, heads concatenated, then `output_proj`.
+    fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+        self.output_proj.forward(&merge_heads(&attention(q, k, v, None, self.scale)?)?)
+    }
+
+    /// Self-attention over all tokens `y` `[B, N, D]`: q, k = RoPE(RMS(·)).
+    pub(crate) fn self_attention(&self, y: &Tensor, rope: &RopeTable) -> Result<Tensor> {
+        let q = norm_rope_heads(&self.q_proj.forward(y)?, self.heads, &self.q_norm.0, Some(rope))?;
+        let k = norm_rope_heads(&self.k_proj.forward(y)?, self.heads, &self.k_norm.0, Some(rope))?;
+        let v = self.heads(&self.v_proj, None, y)?;
+        self.attend(&q, &k, &v)
+    }
+
+    /// Keys `RMS(c·Wkᵀ)` and values `c·Wvᵀ` of a context `[B, M, Dc]`, `[B, H, M, d]` each.
+    pub(crate) fn context_kv(&self, context: &Tensor) -> Result<KvCache> {
+        Ok(KvCache {
+            k: self.heads(&self.k_proj, Some(&self.k_norm), context)?,
+            v: self.heads(&self.v_proj, None, context)?,
+        })
+    }
+
+    /// Cross-attention of `y` `[B, N, D]` to cached context keys/values.
+    pub(crate) fn cross_attention(&self, y: &Tensor, kv: &KvCache) -> Result<Tensor> {
+        let q = self.heads(&self.q_proj, Some(&self.q_norm), y)?;
+        self.attend(&q, &kv.k, &kv.v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use std::collections::HashMap;
+    use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing};
+
+    fn weights(rows: usize, cols: usize, seed: f64) -> Vec<f64> {
+        (0..rows * cols).map(|i| ((i as f64 + 1.0) * seed).sin() * 0.5).collect()
+    }
+
+    fn matvec(w: &[f64], x: &[f64]) -> Vec<f64> {
+        w.chunks(x.len()).map(|r| r.iter().zip(x).map(|(a, b)| a * b).sum()).collect()
+    }
+
+    fn rms(x: &[f64], g: &[f64]) -> Vec<f64> {
+        let r = (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64 + 1e-6).sqrt();
+        x.iter().zip(g).map(|(v, g)| v / r * g).collect()
+    }
+
+    /// rotate-half: channel j pairs with j + d/2, both with angle φ_j
+    fn rope(x: &[f64], ang: &[f64]) -> Vec<f64> {
+        let h = x.len() / 2;
+        let mut y = vec![0.0; x.len()];
+        for j in 0..h {
+            let (c, s) = (ang[j].cos(), ang[j].sin());
+            y[j] = x[j] * c - x[j + h] * s;
+            y[j + h] = x[j + h] * c + x[j] * s;
+        }
+        y
+    }
+
+    /// Self- and cross-attention against a scalar f64 evaluation of spec §3.2 (2 heads of 12).
+    #[test]
+    fn matches_spec_reference() {
+        let d = &Device::Cpu;
+        let (dm, heads, dc, n, m) = (24usize, 2usize, 5usize, 4usize, 3usize);
+        let hd = dm / heads;
+        let cfg = Config { model_channels: dm, num_heads: heads, crossattn_emb_channels: dc, ..Config::libero_2b() };
+        let shapes = [("q_proj", dm, dm), ("k_proj", dm, dm), ("v_proj", dm, dm), ("output_proj", dm, dm)];
+        let mut ws: HashMap<String, Vec<f64>> = HashMap::new();
+        let mut tensors = HashMap::new();
+        for (prefix, kv_in) in [("sa", dm), ("ca", dc)] {
+            for (i, (name, r, c)) in shapes.iter().enumerate() {
+                let c = if matches!(*name, "k_proj" | "v_proj") { kv_in } else { *c };
+                let w = weights(*r, c, 0.37 + i as f64 * 0.11 + kv_in as f64 * 0.01);
+                tensors.insert(
+                    format!("{prefix}.{name}.weight"),
+                    Tensor::from_vec(w.iter().map(|&v| v as f32).collect::<Vec<_>>(), (*r, c), d).unwrap(),
+                );
+                ws.insert(format!("{prefix}.{name}"), w.iter().map(|&v| v as f32 as f64).collect());
+            }
+            for (i, name) in ["q_norm", "k_norm"].iter().enumerate() {
+                let g: Vec<f64> = (0..hd).map(|j| 1.0 + 0.1 * ((j + i) as f64).cos()).collect();
+                tensors.insert(
+                    format!("{prefix}.{name}.weight"),
+                    Tensor::from_vec(g.iter().map(|&v| v as f32).collect::<Vec<_>>(), hd, d).unwrap(),
+                );
+                ws.insert(format!("{prefix}.{name}"), g.iter().map(|&v| v as f32 as f64).collect());
+            }
+        }
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, d);
+        let sa = Attention::new(&cfg, dm, vb.pp("sa")).unwrap();
+        let ca = Attention::new(&cfg, dc, vb.pp("ca")).unwrap();
+        let y: Vec<f64> = (0..n * dm).map(|i| ((i as f64) * 0.71).cos() as f32 as f64).collect();
+        let mut c: Vec<f64> = (0..m * dc).map(|i| ((i as f64) * 1.3).sin() as f32 as f64).collect();
+        c[(m - 1) * dc..].iter_mut().for_each(|v| *v = 0.0); // a zero padding row, attended to
+        let axes = [
+            RopeAxis { pairs: 2, theta: 10000.0 },
+            RopeAxis { pairs: 2, theta: 300.0 },
+            RopeAxis { pairs: 2, theta: 300.0 },
+        ];
+        let table = RopeTable::grid_3d(
+            axes,
+            (1, 2, 2),
+            RopeFreqs::F32 { round_exponents_to_bf16: false },
+            RopePairing::Halves,
+            d,
+        )
+        .unwrap();
+        let angles = table.angles().to_vec2::<f32>().unwrap();
+        let yt = Tensor::from_vec(y.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, n, dm), d).unwrap();
+        let ct = Tensor::from_vec(c.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, m, dc), d).unwrap();
+        let got_sa = sa.self_attention(&yt, &table).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got_ca = ca
+            .cross_attention(&yt, &ca.context_kv(&ct).unwrap())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+
+        let reference = |p: &str, kv_rows: &[Vec<f64>], with_rope: bool| -> Vec<f64> {
+            let w = |k: &str| &ws[&format!("{p}.{k}")];
+            let rows: Vec<Vec<f64>> = (0..n).map(|i| y[i * dm..(i + 1) * dm].to_vec()).collect();
+            let head = |v: &[f64], h: usize| v[h * hd..(h + 1) * hd].to_vec();
+            let mut out = vec![0.0; n * dm];
+            let mut concat = vec![vec![0.0; dm]; n];
+            for h in 0..heads {
+                let ang = |i: usize| angles[i].iter().map(|&a| a as f64).collect::<Vec<_>>();
+                let q: Vec<Vec<f64>> = (0..n)
+                    .map(|i| {
+                        let q = rms(&head(&matvec(w("q_proj"), &rows[i]), h), w("q_norm"));
+                        if with_rope {
+                            rope(&q, &ang(i))
+                        } else {
+                            q
+                        }
+                    })
+                    .collect();
+                let k: Vec<Vec<f64>> = kv_rows
+                    .iter()
+                    .enumerate()
+                    .map(|(j, r)| {
+                        let k = rms(&head(&matvec(w("k_proj"), r), h), w("k_norm"));
+                        if with_rope {
+                            rope(&k, &ang(j))
+                        } else {
+                            k
+                        }
+                    })
+                    .collect();
+                let v: Vec<Vec<f64>> = kv_rows.iter().map(|r| head(&matvec(w("v_proj"), r), h)).collect();
+                for i in 0..n {
+                    let logits: Vec<f64> = k
+                        .iter()
+                        .map(|kj| q[i].iter().zip(kj).map(|(a, b)| a * b).sum::<f64>() / (hd as f64).sqrt())
+                        .collect();
+                    let mx = logits.iter().cloned().fold(f64::MIN, f64::max);
+                    let e: Vec<f64> = logits.iter().map(|l| (l - mx).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for ch in 0..hd {
+                        concat[i][h * hd + ch] = e.iter().zip(&v).map(|(a, vj)| a * vj[ch]).sum::<f64>() / z;
+                    }
+                }
+            }
+            for i in 0..n {
+                out[i * dm..(i + 1) * dm].copy_from_slice(&matvec(w("output_proj"), &concat[i]));
+            }
+            out
+        };
+        let self_rows: Vec<Vec<f64>> = (0..n).map(|i| y[i * dm..(i + 1) * dm].to_vec()).collect();
+        let ctx_rows: Vec<Vec<f64>> = (0..m).map(|i| c[i * dc..(i + 1) * dc].to_vec()).collect();
+        for (got, want) in [(got_sa, reference("sa", &self_rows, true)), (got_ca, reference("ca", &ctx_rows, false))] {
+            for (a, b) in got.iter().zip(&want) {
+                assert!((*a as f64 - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
+    }
+}

@@ -1,0 +1,407 @@
+//! Fast-WAM-IDM under the stateful runtime: [`FastWamPolicy`] implements
+//! [`wamachine_stateful::WamModel`] with two branches run one after the other, exactly as the
+//! native [`crate::idm::replan`]:
+//!
+//! - branch 0 `video`: the [`VideoDit`](crate::VideoDit), one `Video` stream, track `video`
+//!   `[1, C, T, H, W]` (time axis 2), shifted flow Euler with the frame-0 reset to the
+//!   observation latent;
+//! - branch 1 `action`: the [`ActionDit`](crate::ActionDit), one `Action` stream, track `action`
+//!   `[1, S_a, A]` (time axis 1); its condition needs the final video latent, so
+//!   `prepare_branch` runs the t = 0 prefill (counted as `video.num_layers` layer evaluations).
+//!
+//! Observation fields (everything model-side of the VAE and umT5):
+//! - `latent` `[1, C, 1, H, W]`: the VAE latent of the current observation (video frame 0);
+//! - `state` `[proprio_dim]`: the normalised proprio (spec §6.1), the context's proprio token;
+//! - `primary`, `wrist` `[3, h, w]`: the camera images in [−1, 1], used only by the OR score.
+//!
+//! ψ needs the VAE decode of the future frame nearest the next observation (profile
+//! `predicted_frame = "nearest"`); plug it in with [`FastWamPolicy::with_forecaster`].
+
+use std::ops::Range;
+
+use candle_core::{DType, Tensor};
+use wamachine_core::{Hidden, SplitDit, Stream};
+use wamachine_solver::{SchedulePrecision, Solver};
+use wamachine_stateful::{
+    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, StepInput, TrackSpec,
+    WamModel,
+};
+
+use crate::action::{ActionCondition, ActionStep};
+use crate::idm;
+use crate::model::{FastWam, StepInput as DitInput};
+use crate::postprocess::{executable_actions, MinMax};
+use crate::video::{VideoCondition, VideoStep};
+
+/// ψ supplied by the caller: the final samples and the current observation → the predicted one.
+pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
+
+/// The condition of one replan: the context `[text ; proprio]`, the video condition, the
+/// observation latent, and — after the prefill — the action condition.
+pub struct FastWamCondition {
+    context: Tensor,
+    video: VideoCondition,
+    first_frame: Tensor,
+    action: Option<ActionCondition>,
+}
+
+impl FastWamCondition {
+    pub fn video(&self) -> &VideoCondition {
+        &self.video
+    }
+
+    /// The action condition, once the prefill has run.
+    pub fn action(&self) -> Option<&ActionCondition> {
+        self.action.as_ref()
+    }
+}
+
+/// The per-forward context of either branch.
+pub enum FastWamStep {
+    Video(VideoStep),
+    Action(ActionStep),
+}
+
+/// Fast-WAM-IDM as a [`WamModel`].
+pub struct FastWamPolicy {
+    model: FastWam,
+    text: Tensor,
+    precision: SchedulePrecision,
+    actions: Option<MinMax>,
+    spec: ModelSpec,
+    forecaster: Option<Forecaster>,
+}
+
+impl FastWamPolicy {
+    /// `text` `[1, L_t, text_dim]`: the umT5 embedding of the episode's prompt (padded rows
+    /// zeroed); `image` the `[3, h, w]` size of each camera image in observations.
+    pub fn new(model: FastWam, text: Tensor, image: [usize; 3]) -> Self {
+        let cfg = model.config().clone();
+        let s = &cfg.sizes;
+        let spec = ModelSpec {
+            id: "fastwam".into(),
+            branches: vec![
+                BranchSpec {
+                    name: "video".into(),
+                    streams: vec![Stream::Video],
+                    num_layers: cfg.video.num_layers,
+                    num_stages: cfg.sampler.num_inference_steps,
+                    tracks: vec![TrackSpec::new(
+                        "video",
+                        [1, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width],
+                        2,
+                    )],
+                    prepare_layers: 0,
+                },
+                BranchSpec {
+                    name: "action".into(),
+                    streams: vec![Stream::Action],
+                    num_layers: cfg.action.num_layers,
+                    num_stages: cfg.sampler.num_inference_steps,
+                    tracks: vec![TrackSpec::new("action", [1, s.action_horizon, cfg.action.action_dim], 1)],
+                    // the t = 0 video prefill of every layer's K/V
+                    prepare_layers: cfg.video.num_layers,
+                },
+            ],
+            observation: vec![
+                FieldSpec::new("latent", [1, cfg.video.in_dim, 1, s.latent_height, s.latent_width]),
+                FieldSpec::new("state", [cfg.proprio_dim]),
+                FieldSpec::new("primary", image),
+                FieldSpec::new("wrist", image),
+            ],
+            device: text.device().clone(),
+        };
+        Self { model, text, precision: SchedulePrecision::F32, actions: None, spec, forecaster: None }
+    }
+
+    /// The schedule's rounding (`Bf16Inputs` for the official bf16 eval).
+    pub fn with_precision(mut self, precision: SchedulePrecision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    /// Post-processes chunks into executable actions (denormalised, gripper binarised).
+    pub fn with_action_stats(mut self, stats: MinMax) -> Self {
+        self.actions = Some(stats);
+        self
+    }
+
+    /// The model's ψ.
+    pub fn with_forecaster(mut self, forecaster: Forecaster) -> Self {
+        self.forecaster = Some(forecaster);
+        self
+    }
+
+    pub fn model(&self) -> &FastWam {
+        &self.model
+    }
+
+    pub fn precision(&self) -> SchedulePrecision {
+        self.precision
+    }
+
+    /// `ctx = [text ; proprio_encoder(state)]` of an observation.
+    pub fn context(&self, observation: &Observation) -> ModelResult<Tensor> {
+        let state = observation.get("state")?;
+        Ok(self
+            .model
+            .context(&self.text, &state.to_dtype(DType::F32)?.reshape((1, self.model.config().proprio_dim))?)?)
+    }
+}
+
+impl WamModel for FastWamPolicy {
+    type Condition = FastWamCondition;
+    type StepCtx = FastWamStep;
+
+    fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    fn condition(&self, observation: &Observation) -> ModelResult<FastWamCondition> {
+        let s = &self.model.config().sizes;
+        let context = self.context(observation)?;
+        let video = self.model.video_condition(&context, (s.latent_frames, s.latent_height, s.latent_width))?;
+        let first_frame = observation.get("latent")?.clone();
+        Ok(FastWamCondition { context, video, first_frame, action: None })
+    }
+
+    fn solver(&self, branch: usize, _track: usize, cond: &FastWamCondition) -> ModelResult<Box<dyn Solver>> {
+        let cfg = self.model.config();
+        Ok(if branch == 0 {
+            Box::new(idm::video_solver(cfg, &cond.first_frame, self.precision)?.with_finite_check(false))
+        } else {
+            Box::new(idm::action_solver(cfg, self.precision)?.with_finite_check(false))
+        })
+    }
+
+    /// The action branch's prefill of the final video latent (spec §4.4). Replaces any earlier
+    /// one of the same condition.
+    fn prepare_branch(&self, branch: usize, cond: &mut FastWamCondition, earlier: &[BranchSample]) -> ModelResult<()> {
+        if branch == 1 {
+            let video = earlier.first().ok_or("the action branch needs the final video latent")?;
+            let prefill = self.model.prefill(&video.tracks[0], &cond.video)?;
+            cond.action = Some(self.model.action_condition(&cond.context, prefill)?);
+        }
+        Ok(())
+    }
+
+    fn embed(&self, branch: usize, input: &StepInput, cond: &FastWamCondition) -> ModelResult<(Hidden, FastWamStep)> {
+        let track = &input.tracks[0];
+        let dit_input = DitInput { latent: track.latent.clone(), t: track.time };
+        if branch == 0 {
+            let (h, step) = self.model.video().embed(&dit_input, &cond.video)?;
+            Ok((h, FastWamStep::Video(step)))
+        } else {
+            let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+            let (h, step) = self.model.action().embed(&dit_input, action)?;
+            Ok((h, FastWamStep::Action(step)))
+        }
+    }
+
+    fn blocks(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        layers: Range<usize>,
+        ctx: &FastWamStep,
+        cond: &FastWamCondition,
+    ) -> ModelResult<Hidden> {
+        match ctx {
+            FastWamStep::Video(step) => Ok(self.model.video().blocks(h, layers, step, &cond.video)?),
+            FastWamStep::Action(step) => {
+                let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+                Ok(self.model.action().blocks(h, layers, step, action)?)
+            }
+        }
+    }
+
+    fn output(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        ctx: &FastWamStep,
+        _input: &StepInput,
+        cond: &FastWamCondition,
+    ) -> ModelResult<Vec<Tensor>> {
+        let v = match ctx {
+            FastWamStep::Video(step) => self.model.video().output(h, step, &cond.video)?,
+            FastWamStep::Action(step) => {
+                let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+                self.model.action().output(h, step, action)?
+            }
+        };
+        Ok(vec![v])
+    }
+
+    /// The action chunk `[S_a, A]`: normalised units, or executable actions with statistics.
+    fn readout(&self, samples: &[BranchSample], _cond: &FastWamCondition) -> ModelResult<Tensor> {
+        let chunk = samples.get(1).ok_or("no action sample")?.tracks[0].squeeze(0)?.to_dtype(DType::F32)?;
+        match &self.actions {
+            None => Ok(chunk),
+            Some(stats) => {
+                let rows = executable_actions(&chunk, stats)?;
+                let (n, a) = (rows.len(), rows.first().map_or(0, Vec::len));
+                let flat: Vec<f32> = rows.into_iter().flatten().map(|v| v as f32).collect();
+                Tensor::from_vec(flat, (n, a), chunk.device()).map_err(ModelError::from)
+            }
+        }
+    }
+
+    fn forecast(
+        &self,
+        samples: &[BranchSample],
+        _cond: &FastWamCondition,
+        current: &Observation,
+    ) -> ModelResult<Option<Observation>> {
+        match &self.forecaster {
+            Some(f) => f(samples, current),
+            None => Ok(None),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use wamachine_core::golden::Golden;
+    use wamachine_stateful::metrics::{native_layer_evals_per_replan, predicted_layer_evals};
+    use wamachine_stateful::safety::During;
+    use wamachine_stateful::*;
+
+    use crate::config::Config;
+
+    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/golden/fastwam");
+    const MODELS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models");
+    const SEED: u64 = 42;
+    const EPISODE: u64 = 1;
+
+    /// The golden 4 + 4-block model with the golden text context.
+    fn policy() -> FastWamPolicy {
+        let golden = Golden::open(GOLDEN).unwrap();
+        let cfg = Config::from_golden_json(golden.config()).unwrap();
+        let model = FastWam::load(&cfg, crate::verify::checkpoint_file(&golden), DType::F32, &Device::Cpu).unwrap();
+        let text = golden.tensor("in.context_text").unwrap().clone();
+        FastWamPolicy::new(model, text, [3, 4, 4])
+    }
+
+    /// `models/fastwam.toml` fitted to the golden 4-block branches and the 8-action chunk:
+    /// splits (1, 2, 3, 4); the action shift 2 instead of 10 (10 of 32 executed → 2 of 8).
+    fn profile(overrides: &[&str]) -> Profile {
+        let mut p = Profile::for_model(MODELS, "fastwam").unwrap();
+        p.apply_overrides([
+            "branch.video.split={ q = 1, s = 2, e = 3, L = 4 }",
+            "branch.action.split={ q = 1, s = 2, e = 3, L = 4 }",
+            "branch.action.track.action.shift=2",
+        ])
+        .unwrap();
+        p.apply_overrides(overrides.iter().copied()).unwrap();
+        p
+    }
+
+    fn run(
+        profile: Profile,
+        horizon: usize,
+        faults: &[Fault],
+        compare_native: bool,
+    ) -> (EpisodeReport, Recording<SyntheticEnv>) {
+        let policy = policy();
+        let mut env = SyntheticConfig::for_model(policy.spec());
+        env.horizon = horizon;
+        let mut rec = Recording::new(SyntheticEnv::new(env));
+        let mut engine = Engine::new(policy, profile).unwrap();
+        for f in faults {
+            engine.inject(*f);
+        }
+        let cfg = EpisodeConfig {
+            episode: EPISODE,
+            seed: SEED,
+            execution: Execution::Concurrent,
+            forecast: Forecast::Source,
+            compare_native,
+            max_replans: usize::MAX,
+        };
+        let (_, report) = run_episode(engine, &mut rec, cfg).unwrap();
+        (report, rec)
+    }
+
+    /// The crate's own native IDM replan (`idm::replan`) of an observation with the noise of
+    /// replan `t` (video drawn first, then actions).
+    fn native(policy: &FastWamPolicy, obs: &Observation, t: usize) -> Vec<f32> {
+        let spec = policy.spec();
+        let mut noise = noise::replan_noise(SEED, EPISODE, t);
+        let video = noise.standard_normal(spec.branches[0].tracks[0].shape.as_slice(), &Device::Cpu).unwrap();
+        let action = noise.standard_normal(spec.branches[1].tracks[0].shape.as_slice(), &Device::Cpu).unwrap();
+        let context = policy.context(obs).unwrap();
+        let r = idm::replan(policy.model(), &context, obs.get("latent").unwrap(), &video, &action, policy.precision())
+            .unwrap();
+        r.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    #[test]
+    fn stateful_equals_native_bit_for_bit_when_everything_rejects() {
+        let (report, rec) = run(profile(&["mechanisms.tr=false", "or.force=reject", "rr.force=reject"]), 6, &[], false);
+        let p = policy();
+        assert_eq!(rec.executed.len(), 6);
+        for (t, (obs, got)) in rec.observations.iter().zip(&rec.executed).enumerate() {
+            assert_eq!(got, &native(&p, obs, t), "replan {t}");
+        }
+        // no_tr keeps the native rebinding stage: every rejected prefix ran 6 video calls (the
+        // last record also holds the prefix nobody consumed).
+        for r in &report.records[1..] {
+            assert_eq!(r.path, ReplanPath::RejectedPrefix);
+            let extra = if r.unconsumed_prefix { 6 } else { 0 };
+            let counts = (r.branches[0].anticipatory_steps, r.branches[0].steps, r.branches[1].steps);
+            assert_eq!(counts, (6 + extra, 16 + extra, 10));
+        }
+        assert!(report.records.iter().map(|r| r.rr_attempts()).sum::<usize>() > 0);
+    }
+
+    #[test]
+    fn layer_evaluations_drop_as_the_profile_predicts() {
+        let p = profile(&[]);
+        let spec = policy().spec().clone();
+        let (report, rec) = run(p.clone(), 16, &[], true);
+        let recs = &report.records;
+        let reported: usize = recs.iter().map(|r| r.layer_evals).sum();
+        assert_eq!(reported, predicted_layer_evals(&p, &spec, recs).unwrap());
+        let m = report.mode_report();
+        let native_evals = native_layer_evals_per_replan(&p, &spec) as f64;
+        assert!(m.layer_evals_per_replan < native_evals, "{} vs {native_evals}", m.layer_evals_per_replan);
+        assert!(recs.iter().any(|r| r.path == ReplanPath::AcceptedPrefix));
+        assert!(rec.executed.iter().flatten().all(|v| v.is_finite()));
+        assert!(m.action_rmse_vs_native.is_some_and(f64::is_finite));
+        println!("fastwam (golden tiny): native {native_evals} layer evals/replan; {}", m.to_json());
+        println!("{:?}", ModeDetails::aggregate(std::slice::from_ref(&report)));
+    }
+
+    #[test]
+    fn non_finite_values_fall_back_to_native() {
+        let faults = [
+            Fault {
+                replan: 1,
+                target: FaultTarget::ModelOutput { branch: 1, track: 0, stage: 7, during: During::Foreground },
+            },
+            Fault { replan: 2, target: FaultTarget::Endpoint { branch: 1, track: 0 } },
+            Fault { replan: 5, target: FaultTarget::MiddleResidual { branch: 0, during: During::Prefix } },
+        ];
+        let (report, rec) =
+            run(profile(&["rr.force=reject", "or.force=accept", "or.kappa_max=100"]), 7, &faults, false);
+        let events: Vec<(usize, NonFiniteSource)> =
+            report.records.iter().flat_map(|r| r.non_finite.iter().map(|e| (e.replan, e.source))).collect();
+        assert_eq!(
+            events,
+            vec![
+                (1, NonFiniteSource::ModelOutput),
+                (3, NonFiniteSource::Endpoint),
+                (5, NonFiniteSource::MiddleResidual)
+            ]
+        );
+        let p = policy();
+        for t in [1, 3, 5] {
+            assert_eq!(report.records[t].path, ReplanPath::Fallback);
+            assert_eq!(rec.executed[t], native(&p, &rec.observations[t], t), "replan {t}");
+        }
+        assert!(rec.executed.iter().flatten().all(|v| v.is_finite()));
+    }
+}
