@@ -1,0 +1,88 @@
+//! The golden rows of `tests/golden/vae21` and `tests/golden/vae22` (official code, CPU,
+//! float32) through `verify`, plus the whole-chain trace of every recorded stage.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device};
+use wamachine_core::golden::{compare, Golden, Report, Status, Tolerances};
+use wamachine_vae::{load_golden, Config, Trace};
+
+fn dir(name: &str) -> String {
+    format!("{}/../../tests/golden/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The pure inputs: nothing to compute.
+const INPUTS: [&str; 4] = ["f1.dec.z", "f1.x", "fm.dec.z", "fm.x"];
+
+fn worst(report: &Report, group: &str) -> (f64, String, f64) {
+    report
+        .rows()
+        .filter(|(n, _)| n.contains(group))
+        .filter_map(|(n, r)| r.rel_l2.map(|e| (e, n.to_string(), r.max_abs.unwrap_or(0.0))))
+        .fold((0.0, String::new(), 0.0), |a, b| if b.0 > a.0 { b } else { a })
+}
+
+fn check_folder(name: &str) {
+    let golden = Golden::open(dir(name)).unwrap();
+    let mut report = Report::new(&golden, Tolerances::default());
+    let start = Instant::now();
+    wamachine_vae::verify(&golden, &mut report).unwrap();
+    println!("{name}: verify took {:.2} s\n{report}", start.elapsed().as_secs_f64());
+    for group in ["enc.", "z", "dec.", "dec.out"] {
+        for case in ["f1.", "fm."] {
+            let (e, n, m) = worst(&report, &format!("{case}{group}"));
+            println!("{name} worst {case}{group}* rel_l2 {e:.3e} ({n}, max_abs {m:.3e})");
+        }
+    }
+    assert_eq!(report.count(Status::Failed), 0, "{report}");
+    assert_eq!(report.count(Status::NotSupported), 0, "{report}");
+    let inputs: Vec<&str> = report.rows().filter(|(_, r)| r.status == Status::Input).map(|(n, _)| n).collect();
+    assert_eq!(inputs, INPUTS);
+}
+
+#[test]
+fn vae21_verify_passes_every_computed_row() {
+    check_folder("vae21");
+}
+
+#[test]
+fn vae22_verify_passes_every_computed_row() {
+    check_folder("vae22");
+}
+
+/// Every stage of one whole encode / decode (not fed the golden inputs of each stage) is
+/// within the trajectory tolerance, 1e-4.
+fn whole_chain(name: &str) {
+    let golden = Golden::open(dir(name)).unwrap();
+    let cfg = Config::from_golden_json(golden.config()).unwrap();
+    let vae = load_golden(golden.dir(), &cfg, DType::F32, &Device::Cpu).unwrap();
+    let mut worst = (0.0, String::new());
+    let mut rows = 0;
+    for case in ["f1", "fm"] {
+        let mut trace = Trace::new();
+        vae.encode_traced(golden.tensor(&format!("{case}.x")).unwrap(), &mut trace).unwrap();
+        vae.decode_traced(golden.tensor(&format!("{case}.dec.z")).unwrap(), &mut trace).unwrap();
+        for (stage, tensor) in trace.iter() {
+            let row = format!("{case}.{stage}");
+            let (_, rel) = compare(tensor, golden.tensor(&row).unwrap()).unwrap();
+            assert!(rel <= 1e-4, "{row}: rel_l2 {rel:.3e}");
+            rows += 1;
+            if rel > worst.0 {
+                worst = (rel, row);
+            }
+        }
+    }
+    // every golden row but the inputs appears in the trace
+    assert_eq!(rows + INPUTS.len(), golden.names().len());
+    println!("{name}: whole-chain worst rel_l2 {:.3e} ({})", worst.0, worst.1);
+}
+
+#[test]
+fn vae21_whole_chain_stages_match() {
+    whole_chain("vae21");
+}
+
+#[test]
+fn vae22_whole_chain_stages_match() {
+    whole_chain("vae22");
+}
