@@ -1,0 +1,501 @@
+//! Metrics (wamachine-profiles.md §6, CONVENTIONS "Names" and "Timing"): per-replan records,
+//! per-episode reports, the aggregated mode report with exactly the JSON field names of the
+//! bench/eval output, and the DiT clock.
+//!
+//! Definitions:
+//! - **GPU time per replan**: time of the DiT computation (embed, blocks, output head, the
+//!   Fast-WAM prefill) measured by a [`DitClock`] — wall-clock on CPU, device events on GPU —
+//!   of the foreground, the anticipatory prefix the replan used or rejected, and the fallback.
+//!   Solver updates, gates, encoding and readout are outside the spans. A prefix that no replan
+//!   consumed (the episode ended) is added to the last replan. Mean = total / replans, first
+//!   replans included; p50/p95 by linear interpolation between order statistics.
+//! - **O2A**: wall time from handing the real observation to the episode to the action chunk
+//!   being available (encoding, any wait for the prefix, rebinding, the rest of the replan).
+//! - **r_RR** = reused middles / gate attempts. **Skip fraction** = skipped layer evaluations /
+//!   dense layer evaluations of *all* denoising steps of every branch (prefixes and the steps
+//!   that establish or refresh layer state included; the prefill is not a denoising step). This
+//!   all-steps denominator reproduces the paper's Motus figure (RR only on the accepted-prefix
+//!   path: 49.3 % acceptance → 10.4 % skip).
+//! - **r_OR** = prefixes used / prefixes started; **coverage** = prefixes used / non-initial
+//!   replans.
+//! - **Layer evaluations per replan** = Σ over DiT steps of (L − skipped) + prefill layers.
+//! - **Host reads** inside the loop: gate reads, finiteness flags, the OR score and the action
+//!   result; counted per replan.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::machine::TraceEvent;
+use crate::model::ModelSpec;
+use crate::profile::Profile;
+use crate::safety::NonFiniteEvent;
+
+/// Measures the DiT computation. `begin`/`end` bracket each DiT span inside the loop (no
+/// synchronization there); `take_ms` returns the time since the last take and may synchronize
+/// the device (called at replan boundaries). A CUDA implementation records events on the
+/// model's stream in `begin`/`end` and sums their elapsed times in `take_ms`.
+pub trait DitClock: Send {
+    fn begin(&mut self);
+    fn end(&mut self);
+    fn take_ms(&mut self) -> f64;
+}
+
+/// Wall-clock time of the spans (exact on CPU, where the DiT calls are synchronous).
+#[derive(Debug, Default)]
+pub struct WallClock {
+    started: Option<Instant>,
+    total: Duration,
+}
+
+impl DitClock for WallClock {
+    fn begin(&mut self) {
+        self.started = Some(Instant::now());
+    }
+    fn end(&mut self) {
+        if let Some(t) = self.started.take() {
+            self.total += t.elapsed();
+        }
+    }
+    fn take_ms(&mut self) -> f64 {
+        std::mem::take(&mut self.total).as_secs_f64() * 1e3
+    }
+}
+
+/// A deterministic clock: every span counts `ms_per_span` (accounting tests).
+#[derive(Debug)]
+pub struct SpanClock {
+    pub ms_per_span: f64,
+    open: bool,
+    spans: usize,
+}
+
+impl SpanClock {
+    pub fn new(ms_per_span: f64) -> Self {
+        Self { ms_per_span, open: false, spans: 0 }
+    }
+}
+
+impl DitClock for SpanClock {
+    fn begin(&mut self) {
+        self.open = true;
+    }
+    fn end(&mut self) {
+        if std::mem::take(&mut self.open) {
+            self.spans += 1;
+        }
+    }
+    fn take_ms(&mut self) -> f64 {
+        std::mem::take(&mut self.spans) as f64 * self.ms_per_span
+    }
+}
+
+/// How a replan was computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplanPath {
+    /// The first replan: native steps from fresh noise.
+    First,
+    /// A prefix was accepted and continued.
+    AcceptedPrefix,
+    /// A prefix ran and was rejected; refreshed from the TR init.
+    RejectedPrefix,
+    /// κ reached κ_max: no prefix, refreshed from the TR init.
+    ForcedRefresh,
+    /// No prefix (OR off, no forecast): refreshed from the TR init.
+    Refresh,
+    /// A non-finite value was detected: fresh noise, native steps.
+    Fallback,
+}
+
+/// Counters of one branch within one replan.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BranchCounters {
+    /// Denoising steps (DiT calls), anticipatory ones included.
+    pub steps: usize,
+    /// Of which under a predicted condition.
+    pub anticipatory_steps: usize,
+    /// `steps × L`.
+    pub dense_layers: usize,
+    /// `reused middles × (e − s)`.
+    pub skipped_layers: usize,
+    pub rr_attempts: usize,
+    pub rr_accepts: usize,
+    /// Calls of `prepare_branch` (each evaluates `prepare_layers` layers).
+    pub prepare_calls: usize,
+    pub prepare_layers: usize,
+}
+
+impl BranchCounters {
+    /// Layer evaluations: dense − skipped + prepare.
+    pub fn layer_evals(&self) -> usize {
+        self.dense_layers - self.skipped_layers + self.prepare_layers
+    }
+}
+
+/// Everything measured for one replan.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplanRecord {
+    pub replan: usize,
+    pub path: ReplanPath,
+    /// Foreground + anticipatory (+ fallback) DiT time.
+    pub gpu_ms: f64,
+    pub gpu_ms_foreground: f64,
+    pub gpu_ms_anticipatory: f64,
+    /// Set by the episode driver.
+    pub o2a_ms: Option<f64>,
+    pub layer_evals: usize,
+    pub branches: Vec<BranchCounters>,
+    pub prefix_started: bool,
+    pub prefix_used: bool,
+    /// The OR consistency score of the prefix, if one was scored.
+    pub or_score: Option<f64>,
+    /// κ after the replan's decision.
+    pub kappa: u32,
+    pub host_reads: usize,
+    pub non_finite: Vec<NonFiniteEvent>,
+    /// Action RMSE against the native replan of the same observation, if compared.
+    pub action_rmse_vs_native: Option<f64>,
+    /// This (last) record also holds the anticipatory prefix that no replan consumed.
+    pub unconsumed_prefix: bool,
+}
+
+impl ReplanRecord {
+    pub fn rr_attempts(&self) -> usize {
+        self.branches.iter().map(|b| b.rr_attempts).sum()
+    }
+    pub fn rr_accepts(&self) -> usize {
+        self.branches.iter().map(|b| b.rr_accepts).sum()
+    }
+}
+
+/// The record of one episode.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpisodeReport {
+    pub episode: u64,
+    pub records: Vec<ReplanRecord>,
+    pub trace: Vec<TraceEvent>,
+    /// Σ (a − a_native)² and the number of action entries compared.
+    pub action_sq_err: f64,
+    pub action_count: usize,
+    /// From the observation source, if it knows.
+    pub success: Option<bool>,
+}
+
+impl EpisodeReport {
+    /// RMSE of the stateful against the native action chunks of the same observations.
+    pub fn action_rmse_vs_native(&self) -> Option<f64> {
+        (self.action_count > 0).then(|| (self.action_sq_err / self.action_count as f64).sqrt())
+    }
+
+    /// The mode report of this episode alone.
+    pub fn mode_report(&self) -> ModeReport {
+        ModeReport::aggregate(std::slice::from_ref(self))
+    }
+}
+
+/// One mode of the bench/eval JSON, field names exactly as CONVENTIONS "Names". Ratios with
+/// an empty denominator (no gate attempts, no prefixes, no O2A measurement) are `null`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModeReport {
+    pub replans: usize,
+    pub gpu_ms_per_replan: f64,
+    pub gpu_ms_p50: f64,
+    pub gpu_ms_p95: f64,
+    pub o2a_ms: Option<f64>,
+    pub o2a_ms_p50: Option<f64>,
+    pub o2a_ms_p95: Option<f64>,
+    pub r_rr: Option<f64>,
+    pub skip_fraction: Option<f64>,
+    pub r_or: Option<f64>,
+    pub coverage: Option<f64>,
+    pub layer_evals_per_replan: f64,
+    pub action_rmse_vs_native: Option<f64>,
+    pub success_rate: Option<f64>,
+}
+
+fn ratio(num: usize, den: usize) -> Option<f64> {
+    (den > 0).then(|| num as f64 / den as f64)
+}
+
+/// Linear-interpolation percentile (`p` in [0, 1]) of unsorted values; `None` if empty.
+pub fn percentile(values: &[f64], p: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let h = (v.len() - 1) as f64 * p.clamp(0.0, 1.0);
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(v.len() - 1);
+    Some(v[lo] + (h - lo as f64) * (v[hi] - v[lo]))
+}
+
+impl ModeReport {
+    /// Aggregates episodes: totals over all their replans (not a mean of episode means).
+    pub fn aggregate(episodes: &[EpisodeReport]) -> Self {
+        let records: Vec<&ReplanRecord> = episodes.iter().flat_map(|e| &e.records).collect();
+        let replans = records.len();
+        let gpu: Vec<f64> = records.iter().map(|r| r.gpu_ms).collect();
+        let o2a: Vec<f64> = records.iter().filter_map(|r| r.o2a_ms).collect();
+        let sum = |f: &dyn Fn(&BranchCounters) -> usize| records.iter().flat_map(|r| &r.branches).map(f).sum::<usize>();
+        let (attempts, accepts) = (sum(&|b| b.rr_attempts), sum(&|b| b.rr_accepts));
+        let (dense, skipped) = (sum(&|b| b.dense_layers), sum(&|b| b.skipped_layers));
+        let started = records.iter().filter(|r| r.prefix_started).count();
+        let used = records.iter().filter(|r| r.prefix_used).count();
+        let non_initial = records.iter().filter(|r| r.replan > 0).count();
+        let (sq, n) = episodes.iter().fold((0.0, 0usize), |(s, n), e| (s + e.action_sq_err, n + e.action_count));
+        let outcomes: Vec<bool> = episodes.iter().filter_map(|e| e.success).collect();
+        let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        Self {
+            replans,
+            gpu_ms_per_replan: mean(&gpu).unwrap_or(0.0),
+            gpu_ms_p50: percentile(&gpu, 0.5).unwrap_or(0.0),
+            gpu_ms_p95: percentile(&gpu, 0.95).unwrap_or(0.0),
+            o2a_ms: mean(&o2a),
+            o2a_ms_p50: percentile(&o2a, 0.5),
+            o2a_ms_p95: percentile(&o2a, 0.95),
+            r_rr: ratio(accepts, attempts),
+            skip_fraction: ratio(skipped, dense),
+            r_or: ratio(used, started),
+            coverage: ratio(used, non_initial),
+            layer_evals_per_replan: if replans > 0 {
+                records.iter().map(|r| r.layer_evals).sum::<usize>() as f64 / replans as f64
+            } else {
+                0.0
+            },
+            action_rmse_vs_native: (n > 0).then(|| (sq / n as f64).sqrt()),
+            success_rate: (!outcomes.is_empty())
+                .then(|| outcomes.iter().filter(|s| **s).count() as f64 / outcomes.len() as f64),
+        }
+    }
+
+    /// The JSON object of this mode.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("plain numbers serialize")
+    }
+}
+
+/// Counts beside the mode report (not part of the CONVENTIONS JSON): paths taken, non-finite
+/// events by source, host reads, per-branch RR statistics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModeDetails {
+    pub paths: BTreeMap<String, usize>,
+    pub non_finite_events: BTreeMap<String, usize>,
+    pub host_reads_per_replan: f64,
+    /// Per branch index: (r_RR, skip fraction).
+    pub branch_r_rr: Vec<Option<f64>>,
+    pub branch_skip_fraction: Vec<Option<f64>>,
+    pub prefixes_started: usize,
+    pub prefixes_used: usize,
+}
+
+impl ModeDetails {
+    pub fn aggregate(episodes: &[EpisodeReport]) -> Self {
+        let records: Vec<&ReplanRecord> = episodes.iter().flat_map(|e| &e.records).collect();
+        let mut d = ModeDetails::default();
+        for r in &records {
+            let key =
+                serde_json::to_value(r.path).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+            *d.paths.entry(key).or_default() += 1;
+            for ev in &r.non_finite {
+                let key = serde_json::to_value(ev.source)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default();
+                *d.non_finite_events.entry(key).or_default() += 1;
+            }
+        }
+        let n_branches = records.iter().map(|r| r.branches.len()).max().unwrap_or(0);
+        for b in 0..n_branches {
+            let get = |f: &dyn Fn(&BranchCounters) -> usize| {
+                records.iter().filter_map(|r| r.branches.get(b)).map(f).sum::<usize>()
+            };
+            d.branch_r_rr.push(ratio(get(&|c| c.rr_accepts), get(&|c| c.rr_attempts)));
+            d.branch_skip_fraction.push(ratio(get(&|c| c.skipped_layers), get(&|c| c.dense_layers)));
+        }
+        if !records.is_empty() {
+            d.host_reads_per_replan = records.iter().map(|r| r.host_reads).sum::<usize>() as f64 / records.len() as f64;
+        }
+        d.prefixes_started = records.iter().filter(|r| r.prefix_started).count();
+        d.prefixes_used = records.iter().filter(|r| r.prefix_used).count();
+        d
+    }
+}
+
+/// Layer evaluations the profile's step table predicts for the paths the replans took and the
+/// observed RR acceptances: per branch, steps(path) × L − accepts × (e − s) + prefill layers.
+/// Steps per path: first/fallback `stages`; accepted prefix `prefix + rebound` (from stage 0
+/// with TR off: `stages`); rejected prefix the anticipatory steps (`prefix`, or
+/// `entry + prefix` with TR off; none for a branch without prefix steps) plus a refresh; refresh `refresh` (`stages` with TR off). A
+/// fallback's partial work before the detection is not predictable: replans with a fallback
+/// make the prediction `None`. An unconsumed prefix adds its anticipatory steps.
+pub fn predicted_layer_evals(profile: &Profile, spec: &ModelSpec, records: &[ReplanRecord]) -> Option<usize> {
+    let tr = profile.mechanisms.tr;
+    let mut total = 0;
+    for r in records {
+        for (b, (bp, bs)) in profile.branch.iter().zip(&spec.branches).enumerate() {
+            let refresh = if tr { bp.steps.refresh } else { bp.stages };
+            // Branches without prefix steps take no part in a prefix (TR on or off).
+            let anticipatory = match (bp.steps.prefix, tr) {
+                (0, _) => 0,
+                (a, true) => a,
+                (_, false) => bp.rebind_stage(),
+            };
+            let steps = match r.path {
+                ReplanPath::First => bp.stages,
+                ReplanPath::Fallback => return None,
+                ReplanPath::AcceptedPrefix => {
+                    if tr {
+                        bp.steps.prefix + bp.steps.rebound
+                    } else {
+                        bp.stages
+                    }
+                }
+                ReplanPath::RejectedPrefix => anticipatory + refresh,
+                ReplanPath::ForcedRefresh | ReplanPath::Refresh => refresh,
+            };
+            let split = bp.layer_split();
+            let accepts = r.branches.get(b).map_or(0, |c| c.rr_accepts);
+            let prefills = if bs.prepare_layers > 0 {
+                // Once per replan, and once more inside a rejected prefix that ran this branch.
+                1 + usize::from(r.path == ReplanPath::RejectedPrefix && bp.steps.prefix > 0)
+            } else {
+                0
+            };
+            let (steps, prefills) = if r.unconsumed_prefix && bp.steps.prefix > 0 {
+                (steps + anticipatory, prefills + usize::from(bs.prepare_layers > 0))
+            } else {
+                (steps, prefills)
+            };
+            total += steps * split.num_layers() - accepts * split.skipped_on_reuse() + prefills * bs.prepare_layers;
+        }
+    }
+    Some(total)
+}
+
+/// Layer evaluations of native replans: Σ branches (stages × L + prefill layers) per replan.
+pub fn native_layer_evals_per_replan(profile: &Profile, spec: &ModelSpec) -> usize {
+    profile
+        .branch
+        .iter()
+        .zip(&spec.branches)
+        .map(|(bp, bs)| bp.stages * bp.layer_split().num_layers() + bs.prepare_layers)
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(replan: usize, gpu: f64, prefix: (bool, bool), rr: (usize, usize, usize, usize)) -> ReplanRecord {
+        ReplanRecord {
+            replan,
+            path: ReplanPath::First,
+            gpu_ms: gpu,
+            gpu_ms_foreground: gpu,
+            gpu_ms_anticipatory: 0.0,
+            o2a_ms: Some(gpu * 2.0),
+            layer_evals: 10,
+            branches: vec![BranchCounters {
+                steps: 1,
+                anticipatory_steps: 0,
+                dense_layers: rr.2,
+                skipped_layers: rr.3,
+                rr_attempts: rr.0,
+                rr_accepts: rr.1,
+                prepare_calls: 0,
+                prepare_layers: 0,
+            }],
+            prefix_started: prefix.0,
+            prefix_used: prefix.1,
+            or_score: None,
+            kappa: 0,
+            host_reads: 3,
+            non_finite: vec![],
+            action_rmse_vs_native: None,
+            unconsumed_prefix: false,
+        }
+    }
+
+    #[test]
+    fn percentiles_interpolate() {
+        let v = [4.0, 1.0, 3.0, 2.0];
+        assert_eq!(percentile(&v, 0.5), Some(2.5));
+        assert_eq!(percentile(&v, 0.0), Some(1.0));
+        assert_eq!(percentile(&v, 1.0), Some(4.0));
+        assert!((percentile(&v, 0.95).unwrap() - 3.85).abs() < 1e-12);
+        assert_eq!(percentile(&[], 0.5), None);
+    }
+
+    #[test]
+    fn aggregate_and_json_names() {
+        let ep = EpisodeReport {
+            episode: 0,
+            records: vec![
+                record(0, 10.0, (false, false), (4, 2, 100, 40)),
+                record(1, 4.0, (true, true), (2, 2, 60, 40)),
+                record(2, 6.0, (true, false), (2, 0, 80, 0)),
+            ],
+            trace: vec![],
+            action_sq_err: 8.0,
+            action_count: 2,
+            success: Some(true),
+        };
+        let m = ep.mode_report();
+        assert_eq!(m.replans, 3);
+        assert!((m.gpu_ms_per_replan - 20.0 / 3.0).abs() < 1e-12);
+        assert_eq!(m.gpu_ms_p50, 6.0);
+        assert_eq!(m.r_rr, Some(0.5));
+        assert_eq!(m.skip_fraction, Some(80.0 / 240.0));
+        assert_eq!(m.r_or, Some(0.5));
+        assert_eq!(m.coverage, Some(0.5));
+        assert_eq!(m.action_rmse_vs_native, Some(2.0));
+        assert_eq!(m.success_rate, Some(1.0));
+        assert_eq!(m.o2a_ms_p50, Some(12.0));
+        let json = m.to_json();
+        let keys: Vec<&str> = json.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        let mut want = vec![
+            "replans",
+            "gpu_ms_per_replan",
+            "gpu_ms_p50",
+            "gpu_ms_p95",
+            "o2a_ms",
+            "o2a_ms_p50",
+            "o2a_ms_p95",
+            "r_rr",
+            "skip_fraction",
+            "r_or",
+            "coverage",
+            "layer_evals_per_replan",
+            "action_rmse_vs_native",
+            "success_rate",
+        ];
+        want.sort();
+        let mut keys = keys;
+        keys.sort();
+        assert_eq!(keys, want);
+        // Undefined ratios are null.
+        let native = EpisodeReport { records: vec![record(0, 1.0, (false, false), (0, 0, 10, 0))], ..ep };
+        let j = native.mode_report().to_json();
+        assert!(j["r_rr"].is_null() && j["r_or"].is_null() && j["coverage"].is_null());
+    }
+
+    #[test]
+    fn clocks() {
+        let mut c = SpanClock::new(2.0);
+        c.begin();
+        c.end();
+        c.end(); // unmatched end does not count
+        c.begin();
+        c.end();
+        assert_eq!(c.take_ms(), 4.0);
+        assert_eq!(c.take_ms(), 0.0);
+        let mut w = WallClock::default();
+        w.begin();
+        std::thread::sleep(Duration::from_millis(2));
+        w.end();
+        assert!(w.take_ms() >= 2.0);
+    }
+}
