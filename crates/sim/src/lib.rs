@@ -1,0 +1,50 @@
+//! The tiny model's closed-loop task: a procedurally generated planar **moving-target
+//! reacher** with rendered RGB observations.
+//!
+//! A white agent disk and three coloured target disks (red, green, blue) live in the arena
+//! [−1, 1]², seen by a third-person camera of the whole arena and an agent-centred ("wrist")
+//! camera with a 2× zoom (both small RGB images). The instruction names one colour; the episode succeeds when the agent stays
+//! within `success_radius` of that target for `hold_steps` consecutive control steps before
+//! `max_steps`. The policy sees the two images, the agent's own state
+//! (position, velocity — never the targets) and the instruction (a fixed one-hot "text
+//! embedding", [`Goal::context`]); it acts in chunks of `chunk` velocity commands executed
+//! open-loop, as Cosmos Policy does on LIBERO.
+//!
+//! Why the task needs closed-loop feedback: the targets keep moving along paths that turn at
+//! random (hidden per-step draws), so no single frame predicts where the target will be, and a
+//! hidden slowly turning drift ("wind") pushes the agent, so dead reckoning drifts off. Where
+//! the targets are is only visible in the image. All dynamics are smooth (velocity lag,
+//! constant-speed targets with small heading changes, anti-aliased rendering), so consecutive
+//! observations are continuous, as in LIBERO. Everything is deterministic given the episode
+//! seed ([`EpisodeSpec`]), and the hidden draws do not depend on the actions, so every policy
+//! meets the same world on the same seed.
+//!
+//! - [`world`]: goals, seeds and splits, the world state, dynamics and observations;
+//! - [`render`]: the anti-aliased renderer and [`Image`];
+//! - [`policy`]: the [`Expert`], the [`RandomPolicy`] and [`OpenLoop`] baselines, and the
+//!   closed-loop rollout ([`run_episode`], [`evaluate`]);
+//! - [`source`]: the task as the stateful runtime's `ObservationSource` ([`SimSource`]);
+//! - [`demo`]: demonstrations in the Cosmos training layout (observation, action chunk,
+//!   future observation, value);
+//! - [`tiny`]: the tiny Cosmos-Policy-architecture model trained on the task (latents,
+//!   training, the trained policy).
+
+pub mod config;
+pub mod demo;
+pub mod policy;
+pub mod render;
+pub mod source;
+pub mod tiny;
+pub mod world;
+
+pub use config::{ConfigError, Range, TaskConfig};
+pub use demo::{demonstrate, demonstrations, DemoConfig, Sample};
+pub use policy::{
+    evaluate, run_episode, EpisodeOutcome, Evaluation, Expert, OpenLoop, Policy, PolicyError, RandomPolicy, SimError,
+};
+pub use render::{render, Disk, Image, View};
+pub use source::SimSource;
+pub use world::{
+    Action, EpisodeSpec, Goal, Observation, Split, StepOutcome, World, ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS,
+    NUM_GOALS, PROPRIO_DIM,
+};

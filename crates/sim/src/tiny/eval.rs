@@ -1,0 +1,212 @@
+//! Closed-loop evaluation of the tiny model through the stateful runtime: every episode runs
+//! the Cosmos adapter in the [`wamachine_stateful::Engine`] under the task's
+//! [`SimSource`], driven by [`wamachine_stateful::run_episode`], in each requested
+//! [`Mode`] (native, stateful, and the ablations) on the same episodes and the same noise
+//! (each (episode, replan) has its own generator). The result is the bench report shape
+//! (CONVENTIONS "Names") with `success_rate` in every mode.
+
+use std::time::Instant;
+
+use candle_core::Device;
+use serde::Serialize;
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+
+use wamachine_stateful::{
+    run_episode, Decision, Engine, EngineError, EpisodeConfig, EpisodeReport, Execution, Forecast, Mode, ModeDetails,
+    ModeReport, OrDecision, Profile, RrDecision, TraceKind,
+};
+
+use crate::policy::EpisodeOutcome;
+use crate::source::SimSource;
+use crate::tiny::runtime::TinyModel;
+use crate::world::Split;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    pub split: Split,
+    /// Episodes `first..first + episodes` of the split.
+    pub first: u64,
+    pub episodes: u64,
+    /// Base seed of the per-(episode, replan) noise.
+    pub seed: u64,
+    pub modes: Vec<Mode>,
+    /// Compute the native replan of every real observation in the non-native modes and report
+    /// the action RMSE (untimed; delays the prefix worker, so leave it off for timing).
+    pub compare_native: bool,
+    pub execution: Execution,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            split: Split::Heldout,
+            first: 0,
+            episodes: 200,
+            seed: 195,
+            modes: vec![Mode::Native, Mode::Stateful],
+            compare_native: true,
+            execution: Execution::Synchronous,
+        }
+    }
+}
+
+/// The evidence of every gate decision of a mode (from the traces), for choosing thresholds.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct GateSamples {
+    /// Residual Rescaling attempts: cosine and relative fit error.
+    pub rr_cos: Vec<f64>,
+    pub rr_fit: Vec<f64>,
+    /// Observation Rebinding: the score S of every prefix checked, and its components e_m.
+    pub or_score: Vec<f64>,
+    pub or_components: BTreeMap<String, Vec<f64>>,
+}
+
+impl GateSamples {
+    fn collect(reports: &[EpisodeReport]) -> Self {
+        let mut g = Self::default();
+        for event in reports.iter().flat_map(|r| &r.trace) {
+            let TraceKind::Decision(d) = &event.kind else { continue };
+            match d {
+                Decision::Residual {
+                    decision: RrDecision::Reuse { streams, .. } | RrDecision::Recompute { streams, .. },
+                    ..
+                } => {
+                    for s in streams {
+                        g.rr_cos.push(s.cos);
+                        g.rr_fit.push(s.fit);
+                    }
+                }
+                Decision::Rebind(OrDecision::Accept { score, .. } | OrDecision::Reject { score, .. }) => {
+                    g.or_score.push(score.score);
+                    for c in &score.components {
+                        g.or_components.entry(c.name.clone()).or_default().push(c.error);
+                    }
+                }
+                _ => {}
+            }
+        }
+        g
+    }
+
+    /// `p`-quantile (0..1, linear interpolation) of a sample; `None` when empty.
+    pub fn quantile(values: &[f64], p: f64) -> Option<f64> {
+        let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+        v.sort_by(f64::total_cmp);
+        wamachine_stateful::metrics::percentile(&v, p)
+    }
+
+    /// Deciles of every recorded quantity.
+    pub fn summary(&self) -> Value {
+        let q = |v: &[f64]| json!((0..=10).map(|i| Self::quantile(v, i as f64 / 10.0)).collect::<Vec<_>>());
+        let comps: serde_json::Map<String, Value> = self.or_components.iter().map(|(k, v)| (k.clone(), q(v))).collect();
+        json!({
+            "rr_attempts": self.rr_cos.len(),
+            "rr_cos_deciles": q(&self.rr_cos),
+            "rr_fit_deciles": q(&self.rr_fit),
+            "or_checks": self.or_score.len(),
+            "or_score_deciles": q(&self.or_score),
+            "or_component_deciles": comps,
+        })
+    }
+}
+
+/// One mode's result.
+#[derive(Clone, Debug, Serialize)]
+pub struct ModeResult {
+    pub mode: String,
+    pub report: ModeReport,
+    pub details: ModeDetails,
+    #[serde(skip)]
+    pub gates: GateSamples,
+    pub outcomes: Vec<EpisodeOutcome>,
+    pub seconds: f64,
+}
+
+/// A whole evaluation.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub split: Split,
+    pub first: u64,
+    pub episodes: u64,
+    pub modes: Vec<ModeResult>,
+}
+
+impl EvalReport {
+    /// The bench/eval JSON: `{"model","size","device","dtype","card","modes":{key: {…}}}`, each
+    /// mode the [`ModeReport`] fields (with `success_rate`).
+    pub fn to_json(&self, size: &str, device: &str, card: &str) -> Value {
+        let modes: serde_json::Map<String, Value> =
+            self.modes.iter().map(|m| (m.mode.clone(), m.report.to_json())).collect();
+        json!({
+            "model": "tiny",
+            "size": size,
+            "device": device,
+            "dtype": "f32",
+            "card": card,
+            "split": self.split,
+            "episodes": self.episodes,
+            "first_episode": self.first,
+            "modes": modes,
+        })
+    }
+
+    pub fn mode(&self, key: &str) -> Option<&ModeResult> {
+        self.modes.iter().find(|m| m.mode == key)
+    }
+}
+
+/// Runs one mode over the episodes; `progress` sees every finished episode.
+pub fn evaluate_mode(
+    model: &TinyModel,
+    profile: &Profile,
+    mode: Mode,
+    opts: &EvalOptions,
+    device: &Device,
+    mut progress: impl FnMut(&EpisodeOutcome),
+) -> Result<ModeResult, EngineError> {
+    let started = Instant::now();
+    let profile = profile.clone().with_mode(mode);
+    let mut source = SimSource::new(model.file().task.clone(), opts.split, opts.first, device.clone())
+        .with_codec(model.codec().clone());
+    let mut reports: Vec<EpisodeReport> = Vec::with_capacity(opts.episodes as usize);
+    for episode in 0..opts.episodes {
+        let goal = source.spec(episode).goal;
+        let policy = model.policy(goal).map_err(|e| EngineError::Tensor { during: "tiny policy".into(), source: e })?;
+        let engine = Engine::new(policy, profile.clone())?;
+        let config = EpisodeConfig {
+            episode,
+            seed: opts.seed,
+            execution: opts.execution,
+            forecast: Forecast::Model,
+            compare_native: opts.compare_native && mode != Mode::Native,
+            max_replans: usize::MAX,
+        };
+        let (_, report) = run_episode(engine, &mut source, config)?;
+        reports.push(report);
+        if let Some(o) = source.outcomes().last() {
+            progress(o);
+        }
+    }
+    Ok(ModeResult {
+        mode: mode.key().to_string(),
+        report: ModeReport::aggregate(&reports),
+        details: ModeDetails::aggregate(&reports),
+        gates: GateSamples::collect(&reports),
+        outcomes: source.outcomes().to_vec(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Runs every mode of `opts` on the same episodes.
+pub fn evaluate(
+    model: &TinyModel,
+    profile: &Profile,
+    opts: &EvalOptions,
+    device: &Device,
+) -> Result<EvalReport, EngineError> {
+    let modes =
+        opts.modes.iter().map(|&m| evaluate_mode(model, profile, m, opts, device, |_| ())).collect::<Result<_, _>>()?;
+    Ok(EvalReport { split: opts.split, first: opts.first, episodes: opts.episodes, modes })
+}

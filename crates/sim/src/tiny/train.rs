@@ -1,0 +1,437 @@
+//! Training the tiny model on expert demonstrations (candle, AdamW).
+//!
+//! Target: the Cosmos rectified-flow denoiser in σ space (spec §4). Per sample, σ is drawn
+//! log-normally (`ln σ ~ N(μ, s²)`, clamped to `[σ_lo, σ_hi]`), `x_σ = x0 + σ·ε`, the denoiser
+//! predicts x0 with the conditioning frames replaced by the clean ones (latent injection of the
+//! proprio into frame 1, the cameras into 2 and 3), and the loss is the velocity MSE over the
+//! generated frames (action chunk, future proprio, future cameras, value):
+//! `‖x̂0 − x0‖² / t²` with `t = σ/(1+σ)`, since `x̂0 − x0 = −t·(F − (ε − x0))`.
+//! Weights are initialised DiT-style (adaLN-Zero: every modulation output, the time MLP's last
+//! layer and the final projection start at zero, so each block starts as the identity).
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use wamachine_core::SplitDit;
+use wamachine_cosmos::{Config, CosmosDit, Denoiser, NoisyLatent};
+
+use crate::config::TaskConfig;
+use crate::demo::{demonstrations, DemoConfig, Sample};
+use crate::policy::{Expert, SimError};
+use crate::render::Image;
+use crate::tiny::latent::{LatentCodec, LatentStats};
+use crate::tiny::spec::TinySpec;
+use crate::world::{EpisodeSpec, Observation, Split, CONTEXT_DIM, CONTEXT_TOKENS};
+
+/// Settings of a training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Demonstration episodes: train-split episodes `0..episodes`.
+    pub episodes: u64,
+    pub steps: usize,
+    pub batch: usize,
+    /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
+    pub lr: f64,
+    pub min_lr: f64,
+    pub warmup: usize,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// μ and s of `ln σ`.
+    pub log_sigma_mean: f64,
+    pub log_sigma_std: f64,
+    /// σ clamp.
+    pub sigma_lo: f64,
+    pub sigma_hi: f64,
+    /// Seed of the batch order, σ and ε draws.
+    pub seed: u64,
+    /// Steps between loss-curve points.
+    pub log_every: usize,
+    /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
+    pub ema_decay: f64,
+    /// Stop early (and say so in the report) once training has run this long.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_seconds: Option<f64>,
+    /// Start from these weights (a `weights.safetensors` of the same size) instead of the
+    /// initialisation; the optimizer state starts fresh.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
+}
+
+impl TrainConfig {
+    /// The recipe of the shipped checkpoint.
+    pub fn shipped() -> Self {
+        Self {
+            episodes: 3000,
+            steps: 6000,
+            batch: 32,
+            lr: 1e-3,
+            min_lr: 5e-5,
+            warmup: 200,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            log_sigma_mean: 16f64.ln(),
+            log_sigma_std: 1.0,
+            sigma_lo: 3.0,
+            sigma_hi: 100.0,
+            seed: 0,
+            log_every: 100,
+            ema_decay: 0.999,
+            max_seconds: None,
+            init: None,
+        }
+    }
+
+    fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let span = (self.steps - self.warmup).max(1) as f64;
+        let p = ((step - self.warmup) as f64 / span).min(1.0);
+        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+/// One point of the loss curve: mean loss over the last `log_every` steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    pub step: usize,
+    pub loss: f64,
+    /// Mean squared error of the action chunk read out of the x0 prediction (tile average),
+    /// σ as drawn.
+    pub action_mse: f64,
+    pub lr: f64,
+    pub seconds: f64,
+}
+
+/// What a run produced besides the weights.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub task: TaskConfig,
+    pub tiny: TinySpec,
+    pub train: TrainConfig,
+    pub parameters: usize,
+    pub samples: usize,
+    pub demo_success_rate: f64,
+    /// The image-latent standardisation fitted on the demonstration images.
+    pub stats: LatentStats,
+    pub curve: Vec<LossPoint>,
+    /// Steps actually run (fewer than `train.steps` only when `max_seconds` stopped it).
+    pub steps_done: usize,
+    pub seconds: f64,
+    pub threads: usize,
+}
+
+/// A demonstration sample with 8-bit images (a quarter of the memory).
+struct Compact {
+    images: [Vec<u8>; 4],
+    sample: Sample,
+}
+
+fn quantize(img: &Image) -> Vec<u8> {
+    img.to_u8()
+}
+
+fn dequantize(size: usize, bytes: &[u8]) -> Image {
+    Image::from_chw(size, bytes.iter().map(|&b| b as f32 / 255.0).collect()).expect("3·S·S bytes")
+}
+
+impl Compact {
+    fn new(mut s: Sample) -> Self {
+        let images = [
+            quantize(&s.observation.image),
+            quantize(&s.observation.wrist),
+            quantize(&s.future.image),
+            quantize(&s.future.wrist),
+        ];
+        let empty = Image::filled(0, [0.0; 3]);
+        for img in [&mut s.observation.image, &mut s.observation.wrist, &mut s.future.image, &mut s.future.wrist] {
+            *img = empty.clone();
+        }
+        Self { images, sample: s }
+    }
+
+    fn expand(&self, size: usize) -> Sample {
+        let mut s = self.sample.clone();
+        let img = |k: usize| dequantize(size, &self.images[k]);
+        s.observation = Observation { image: img(0), wrist: img(1), ..s.observation };
+        s.future = Observation { image: img(2), wrist: img(3), ..s.future };
+        s
+    }
+}
+
+/// Initialises every variable of a freshly built model in place (module docs).
+pub fn initialize(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let zero = name.contains("adaln_modulation") && name.ends_with(".2.weight")
+            || name.ends_with("t_embedder.1.linear_2.weight")
+            || name.ends_with("final_layer.linear.weight");
+        let values: Vec<f32> = if name.ends_with("norm.weight") {
+            vec![1.0; var.elem_count()]
+        } else if zero {
+            vec![0.0; var.elem_count()]
+        } else {
+            // Xavier-uniform-like normal: std = sqrt(2 / (fan_in + fan_out)).
+            let (fan_out, fan_in) = (dims[0], dims.get(1).copied().unwrap_or(1));
+            let std = (2.0 / (fan_in + fan_out) as f64).sqrt();
+            (0..var.elem_count()).map(|_| (std * rng.sample::<f64, _>(StandardNormal)) as f32).collect()
+        };
+        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
+    }
+    Ok(())
+}
+
+/// A trainable model: the Cosmos DiT built from a `VarMap` (keys `net.…`, as the official
+/// checkpoint), wrapped in its denoiser.
+pub struct Trainable {
+    pub varmap: VarMap,
+    pub denoiser: Denoiser,
+    pub cfg: Config,
+}
+
+impl Trainable {
+    pub fn new(cfg: &Config, device: &Device, seed: u64) -> candle_core::Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let dit = CosmosDit::new(cfg, vb.pp("net"))?;
+        initialize(&varmap, seed)?;
+        Ok(Self { varmap, denoiser: Denoiser::new(dit), cfg: cfg.clone() })
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// The per-sample losses `[B]` (velocity MSE over the generated frames) and the squared
+    /// error of the read-out action chunk `[B]`, for clean latents `x0` `[B, C, T, H, W]`, text `[B, M, Dc]`,
+    /// σ per sample and noise `eps` like `x0`.
+    pub fn losses(
+        &self,
+        x0: &Tensor,
+        text: &Tensor,
+        sigma: &[f64],
+        eps: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (b, _, _, _, _) = x0.dims5()?;
+        let device = x0.device();
+        let s32: Vec<f32> = sigma.iter().map(|&s| s as f32).collect();
+        let sig = Tensor::from_vec(s32.clone(), (b, 1, 1, 1, 1), device)?;
+        let x_sigma = (x0 + eps.broadcast_mul(&sig)?)?;
+        let cond = self.denoiser.prepare(text, x0, None)?;
+        let noisy = NoisyLatent { x: x_sigma, sigma: Tensor::from_vec(s32, b, device)? };
+        let pred = self.denoiser.forward(&noisy, &cond)?;
+        let l = &self.cfg.layout;
+        let first = l.conditioning_frames;
+        let generated = l.latent_frames - first;
+        let err = (&pred - x0)?.narrow(2, first, generated)?.sqr()?;
+        let per_sample = err.flatten_from(1)?.mean(1)?;
+        let weight: Vec<f32> = sigma.iter().map(|&s| ((1.0 + s) / s).powi(2) as f32).collect();
+        let loss = (per_sample * Tensor::from_vec(weight, b, device)?)?;
+        // The action chunk as the policy reads it (tile average) vs the demonstrated one.
+        let action = (l.read_actions(&pred.detach())? - l.read_actions(x0)?)?.sqr()?.flatten_from(1)?.mean(1)?;
+        Ok((loss, action))
+    }
+}
+
+/// Exponential moving average of every variable, warmed up as `min(decay, (1+n)/(10+n))`.
+struct Ema {
+    decay: f64,
+    vars: Vec<(candle_core::Var, Tensor)>,
+}
+
+impl Ema {
+    fn new(varmap: &VarMap, decay: f64) -> candle_core::Result<Self> {
+        let data = varmap.data().lock().expect("varmap lock");
+        let vars = data
+            .values()
+            .map(|v| Ok((v.clone(), v.as_tensor().detach().copy()?)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self { decay, vars })
+    }
+
+    fn update(&mut self, step: usize) -> candle_core::Result<()> {
+        if self.decay <= 0.0 {
+            return Ok(());
+        }
+        let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
+        for (var, avg) in &mut self.vars {
+            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the averages into the variables (the model then holds the EMA weights).
+    fn store(&self, _varmap: &VarMap) -> candle_core::Result<()> {
+        if self.decay <= 0.0 {
+            return Ok(());
+        }
+        for (var, avg) in &self.vars {
+            var.set(avg)?;
+        }
+        Ok(())
+    }
+}
+
+/// Global-norm gradient clipping; returns the norm before clipping.
+fn clip(grads: &mut candle_core::backprop::GradStore, vars: &[Var], max_norm: f64) -> candle_core::Result<f64> {
+    let mut sq = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = sq.sqrt();
+    if max_norm > 0.0 && norm > max_norm {
+        let scale = max_norm / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// Errors of a training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Trains a model from scratch; `progress` sees every loss-curve point as it is made.
+pub fn train(
+    task: &TaskConfig,
+    tiny: &TinySpec,
+    tc: &TrainConfig,
+    device: &Device,
+    mut progress: impl FnMut(&LossPoint),
+) -> Result<(Trainable, TrainReport), TrainError> {
+    tiny.validate(task).map_err(TrainError::Invalid)?;
+    if tc.batch == 0 || tc.steps == 0 || tc.log_every == 0 {
+        return Err(TrainError::Invalid("batch, steps and log_every must be > 0".into()));
+    }
+    let started = Instant::now();
+    let cfg = tiny.cosmos_config(task);
+    let specs = EpisodeSpec::range(Split::Train, 0, tc.episodes);
+    let (samples, outcomes) = demonstrations(task, &DemoConfig::default(), &specs, &mut Expert::default())?;
+    let demo_success_rate = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
+    let images = samples.iter().take(4000).flat_map(|s| [&s.observation.image, &s.observation.wrist]);
+    let stats = LatentStats::fit(tiny, task.image_size, images);
+    let codec = LatentCodec::new(&cfg, tiny, task.image_size, stats.clone());
+    let data: Vec<Compact> = samples.into_iter().map(Compact::new).collect();
+    if data.is_empty() {
+        return Err(TrainError::Invalid("no demonstration samples".into()));
+    }
+
+    let mut model = Trainable::new(&cfg, device, tc.seed)?;
+    if let Some(path) = &tc.init {
+        model.varmap.load(path)?;
+    }
+    let vars = model.varmap.all_vars();
+    let (decay, no_decay): (Vec<Var>, Vec<Var>) = vars.iter().cloned().partition(|v| v.rank() >= 2);
+    let params = |wd| ParamsAdamW { lr: tc.lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay: wd };
+    let mut opt_decay = AdamW::new(decay, params(tc.weight_decay))?;
+    let mut opt_plain = AdamW::new(no_decay, params(0.0))?;
+
+    let mut ema = Ema::new(&model.varmap, tc.ema_decay)?;
+    let mut steps_done = 0;
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x7124_0001);
+    let mut curve = Vec::new();
+    let (mut acc_loss, mut acc_action, mut acc_n) = (0f64, 0f64, 0usize);
+    let n = codec.sample_len();
+    for step in 0..tc.steps {
+        let lr = tc.lr_at(step);
+        opt_decay.set_learning_rate(lr);
+        opt_plain.set_learning_rate(lr);
+        let t_data = Instant::now();
+        let picks: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..data.len())).collect();
+        let mut x0 = Vec::with_capacity(tc.batch * n);
+        let mut text = Vec::with_capacity(tc.batch * CONTEXT_TOKENS * CONTEXT_DIM);
+        for &i in &picks {
+            let s = data[i].expand(task.image_size);
+            x0.extend(codec.training_target(&s));
+            text.extend(s.observation.goal.context_tokens());
+        }
+        let sigma: Vec<f64> = (0..tc.batch)
+            .map(|_| {
+                let z: f64 = rng.sample(StandardNormal);
+                (tc.log_sigma_mean + tc.log_sigma_std * z).exp().clamp(tc.sigma_lo, tc.sigma_hi)
+            })
+            .collect();
+        let eps: Vec<f32> = (0..tc.batch * n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        let shape = codec.shape(tc.batch);
+        let x0 = Tensor::from_vec(x0, shape, device)?;
+        let text = Tensor::from_vec(text, (tc.batch, CONTEXT_TOKENS, CONTEXT_DIM), device)?;
+        let eps = Tensor::from_vec(eps, shape, device)?;
+        let t_fwd = Instant::now();
+        let (losses, action) = model.losses(&x0, &text, &sigma, &eps)?;
+        let loss = losses.mean_all()?;
+        let t_bwd = Instant::now();
+        let mut grads = loss.backward()?;
+        let t_opt = Instant::now();
+        clip(&mut grads, &vars, tc.grad_clip)?;
+        opt_decay.step(&grads)?;
+        opt_plain.step(&grads)?;
+        ema.update(step)?;
+        steps_done = step + 1;
+        if std::env::var_os("TRAIN_PROFILE").is_some() {
+            eprintln!(
+                "profile: data {:.3} s, forward {:.3} s, backward {:.3} s, optimizer {:.3} s",
+                (t_fwd - t_data).as_secs_f64(),
+                (t_bwd - t_fwd).as_secs_f64(),
+                (t_opt - t_bwd).as_secs_f64(),
+                t_opt.elapsed().as_secs_f64()
+            );
+        }
+        acc_loss += loss.to_scalar::<f32>()? as f64;
+        acc_action += action.mean_all()?.to_scalar::<f32>()? as f64;
+        acc_n += 1;
+        if (step + 1) % tc.log_every == 0 || step + 1 == tc.steps {
+            let point = LossPoint {
+                step: step + 1,
+                loss: acc_loss / acc_n as f64,
+                action_mse: acc_action / acc_n as f64,
+                lr,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            progress(&point);
+            curve.push(point);
+            (acc_loss, acc_action, acc_n) = (0.0, 0.0, 0);
+        }
+        if tc.max_seconds.is_some_and(|m| started.elapsed().as_secs_f64() >= m) {
+            break;
+        }
+    }
+    ema.store(&model.varmap)?;
+    let report = TrainReport {
+        task: task.clone(),
+        tiny: tiny.clone(),
+        train: tc.clone(),
+        parameters: model.parameters(),
+        samples: data.len(),
+        demo_success_rate,
+        stats,
+        curve,
+        steps_done,
+        seconds: started.elapsed().as_secs_f64(),
+        threads: candle_core::utils::get_num_threads(),
+    };
+    Ok((model, report))
+}
