@@ -1,13 +1,30 @@
-//! The `wamachine` command line.
+//! The `wamachine` command line: `demo`, `bench`, `inspect`, `verify`.
 
+pub mod bench;
+pub mod clock;
+pub mod demo;
+pub mod inspect;
+pub mod plot;
+pub mod report;
+pub mod run;
 mod verify;
+pub mod zoo;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use std::process::ExitCode;
 
-/// wamachine — stateful inference runtime for World Action Models.
+/// wamachine — training-free stateful inference runtime for World Action Models
+/// (Cosmos Policy, Fast-WAM-IDM, Motus): Trajectory Remapping, Observation Rebinding and
+/// Residual Rescaling over native DiT inference.
 #[derive(Debug, Parser)]
-#[command(name = "wamachine", version, about, long_about = None)]
+#[command(
+    name = "wamachine",
+    version,
+    about,
+    long_about = None,
+    after_help = "Start with `wamachine demo` (embedded tiny models, no download, under a minute on 2 cores).\n\
+                  Model ids: cosmos, fastwam, motus. Errors are one line on stderr; the exit status is non-zero."
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -15,24 +32,56 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Run a short closed-loop episode native and stateful on embedded tiny models and print
+    /// replans, DiT time per replan, O2A latency, speedups, r_RR, layer-skip, r_OR, coverage
+    /// and the action RMSE against native.
+    #[command(after_help = "Example: wamachine demo --model cosmos --replans 24")]
+    Demo(demo::DemoArgs),
+    /// Time N replans of one model per mode (native, stateful, ablations) and report the
+    /// profile §6 metrics (mean, p50, p95) as a table, the CONVENTIONS JSON and an SVG plot.
+    #[command(after_help = "Examples:\n  \
+        wamachine bench --model cosmos --size tiny --mode ablation --replans 30 --json out.json --plot out.svg\n  \
+        wamachine bench --model fastwam --size full --device cuda --dtype bf16 --set or.force=rate:0.835 --set rr.force=rate:0.792\n  \
+        wamachine bench --model cosmos --config tests/golden/cosmos/config.json --checkpoint tests/golden/cosmos/checkpoint.pt\n\
+        JSON: {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{native|stateful|no_tr|no_or|no_rr: {replans, gpu_ms_per_replan, gpu_ms_p50, \
+        gpu_ms_p95, o2a_ms, o2a_ms_p50, o2a_ms_p95, r_rr, skip_fraction, r_or, coverage, layer_evals_per_replan, action_rmse_vs_native, \
+        success_rate}}} (undefined ratios are null; success_rate is null: the synthetic loop has no task).")]
+    Bench(bench::BenchArgs),
+    /// List a checkpoint's keys, shapes, dtypes and parameter count, and tell which model it
+    /// is (closest architecture by key set, with its missing and unexpected keys).
+    #[command(after_help = "Exit status 0 iff the file holds exactly one architecture's key set.\n\
+        Example: wamachine inspect --checkpoint tests/golden/motus/mp_rank_00_model_states.pt --no-keys")]
+    Inspect(inspect::InspectArgs),
     /// Check a model against golden vectors of the official code (one row per golden tensor).
     Verify(verify::VerifyArgs),
 }
 
-/// The models wamachine knows (ids used everywhere: CLI, `models/<id>.toml`, JSON).
+/// What `verify` can check: the three WAMs and their encoders.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum ModelId {
+pub enum VerifyTarget {
     Cosmos,
     Fastwam,
     Motus,
+    /// Wan2.1 VAE (Cosmos Policy's tokenizer).
+    Vae21,
+    /// Wan2.2 VAE (Fast-WAM, Motus).
+    Vae22,
+    /// Wan's umT5 text encoder (Fast-WAM, Motus); reads the folder's Wan-format files.
+    Umt5,
+    /// Qwen3-VL vision-language encoder (Motus's VLM).
+    Qwen3vl,
 }
 
-impl ModelId {
+impl VerifyTarget {
     pub fn as_str(&self) -> &'static str {
         match self {
-            ModelId::Cosmos => "cosmos",
-            ModelId::Fastwam => "fastwam",
-            ModelId::Motus => "motus",
+            VerifyTarget::Cosmos => "cosmos",
+            VerifyTarget::Fastwam => "fastwam",
+            VerifyTarget::Motus => "motus",
+            VerifyTarget::Vae21 => "vae21",
+            VerifyTarget::Vae22 => "vae22",
+            VerifyTarget::Umt5 => "umt5",
+            VerifyTarget::Qwen3vl => "qwen3vl",
         }
     }
 }
@@ -40,6 +89,25 @@ impl ModelId {
 /// Runs a parsed command; `Ok(code)` is the process exit status.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Demo(args) => demo::run(args),
+        Command::Bench(args) => bench::run(args),
+        Command::Inspect(args) => inspect::run(args),
         Command::Verify(args) => verify::run(args),
     }
+}
+
+/// A command-line parse error as one line: clap's message with its hints, without the usage
+/// block (`--help` shows that).
+pub fn one_line_usage_error(err: &clap::Error) -> String {
+    let text = err.render().to_string();
+    let parts: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty() && !l.starts_with("Usage:") && !l.starts_with("For more information"))
+        .collect();
+    let mut line = parts.join("; ");
+    if !line.starts_with("error:") {
+        line = format!("error: {line}");
+    }
+    format!("{line} (see `wamachine --help`)")
 }

@@ -1,6 +1,6 @@
 //! `wamachine verify --model M --golden DIR [--tol X] [--strict]`.
 
-use super::ModelId;
+use super::VerifyTarget;
 use anyhow::Context;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -8,9 +8,9 @@ use wamachine_core::golden::{Golden, Report, Tolerances};
 
 #[derive(Debug, clap::Args)]
 pub struct VerifyArgs {
-    /// Model architecture of the golden folder.
+    /// Architecture of the golden folder.
     #[arg(long, value_enum)]
-    model: ModelId,
+    model: VerifyTarget,
     /// Golden folder (config.json, io.safetensors, weights / official checkpoint).
     #[arg(long)]
     golden: PathBuf,
@@ -23,12 +23,21 @@ pub struct VerifyArgs {
 }
 
 pub fn run(args: VerifyArgs) -> anyhow::Result<ExitCode> {
-    let golden =
-        Golden::open(&args.golden).with_context(|| format!("opening golden folder {}", args.golden.display()))?;
+    // umT5: CONVENTIONS.md — the Wan-format files are the real ones (`wan_io.safetensors`; the HF
+    // `io.safetensors` beside it holds the same names and values)
+    let golden = match args.model {
+        VerifyTarget::Umt5 => Golden::open_with(&args.golden, "wan_io.safetensors"),
+        _ => Golden::open(&args.golden),
+    }
+    .with_context(|| format!("opening golden folder {}", args.golden.display()))?;
     let mut report = Report::new(&golden, Tolerances { single: args.tol });
     let verified = match args.model {
-        ModelId::Cosmos | ModelId::Fastwam => Ok(()),
-        ModelId::Motus => wamachine_motus::verify(&golden, &mut report),
+        VerifyTarget::Cosmos => wamachine_cosmos::verify(&golden, &mut report),
+        VerifyTarget::Fastwam => wamachine_fastwam::verify(&golden, &mut report),
+        VerifyTarget::Motus => wamachine_motus::verify(&golden, &mut report),
+        VerifyTarget::Vae21 | VerifyTarget::Vae22 => wamachine_vae::verify(&golden, &mut report),
+        VerifyTarget::Umt5 => wamachine_text::verify(&golden, &mut report),
+        VerifyTarget::Qwen3vl => wamachine_qwen3vl::verify(&golden, &mut report),
     };
     verified.with_context(|| format!("verifying {} against {}", args.model.as_str(), args.golden.display()))?;
     println!("wamachine verify --model {} --golden {}", args.model.as_str(), args.golden.display());

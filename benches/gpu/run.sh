@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# GPU machine: the whole issue-9 table in one `run` call (ship `.gpu/` with `carry: [".gpu"]`):
+#   RUN_BUDGET=570 bash .gpu/run.sh [sections...]
+# Sections (default: all, in this order):
+#   kernels        fused kernels vs their CPU references (gpu_profile kernels)
+#   guard          accuracy guard: bf16 GPU vs f32 CPU on the small golden configs
+#   o2a            O2A breakdown: VAE encode/decode per model, Motus's Qwen3-VL pass (full size)
+#   bench_<m>      wamachine bench --size full --device cuda --dtype bf16 --mode ablation
+#                  --replans 50, acceptance FORCED to the paper's rates (or.force / rr.force)
+#   natural_<m>    the same, --mode stateful, gates NATURAL (seeded random weights' own rates)
+#   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off (finding 1)
+#   concurrent     cosmos --mode stateful, forced rates, prefix on the worker thread while the
+#                  simulated execution (100 ms per chunk) runs
+#   profile        gpu_profile profile (phase-A op profile, same-card baseline)
+# Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
+# that fails with it is repeated without). A section is skipped when its estimate no longer
+# fits RUN_BUDGET seconds; skipped sections are listed last (run them in a second call).
+# Results go to /tmp/wam-res and are tarred into $OUT/results.tgz after every section.
+set -uo pipefail
+OUT="${OUT:-/tmp/wam-out}"; mkdir -p "$OUT"
+RES=/tmp/wam-res; mkdir -p "$RES"
+exec > >(tee -a "$OUT/log.txt") 2>&1
+cd "$(dirname "$0")/.."
+T0=$(date +%s); BUDGET="${RUN_BUDGET:-570}"
+bash .gpu/unpack.sh
+BIN=/tmp/gpu-bin; PRE="$BIN/libcopycount.so"
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm,temperature.gpu,power.draw,power.limit --format=csv | tee "$RES/card.txt"
+echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none) (+ uncommitted working tree); date: $(date -u +%FT%TZ)" | tee -a "$RES/card.txt"
+cat .gpu/BUILD_INFO 2>/dev/null | tee -a "$RES/card.txt"
+declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816"
+                   [fastwam]="--set or.force=rate:0.835 --set rr.force=rate:0.792"
+                   [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
+declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60 [concurrent]=40
+                 [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
+                 [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
+                 [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
+all="kernels guard o2a bench_cosmos bench_fastwam bench_motus natural_cosmos natural_fastwam natural_motus nocache_cosmos nocache_fastwam nocache_motus concurrent profile"
+sections="${*:-$all}"
+skipped=""
+bench() { # name, args...  (interposer preloaded; repeated without it on failure)
+  local name=$1; shift
+  LD_PRELOAD="$PRE" timeout 280 "$BIN/wamachine" bench --size full --device cuda --dtype bf16 "$@" \
+    --json "$RES/$name.json" --gpu-json "$RES/$name-gpu.json" --plot "$RES/$name.svg" > "$RES/$name.txt" 2>&1
+  local rc=$?
+  if [ $rc -ne 0 ]; then
+    echo "  $name failed with the interposer (rc=$rc): $(tail -3 "$RES/$name.txt")"; mv "$RES/$name.txt" "$RES/$name-preload-failed.txt"
+    timeout 280 "$BIN/wamachine" bench --size full --device cuda --dtype bf16 "$@" \
+      --json "$RES/$name.json" --gpu-json "$RES/$name-gpu.json" --plot "$RES/$name.svg" > "$RES/$name.txt" 2>&1
+    rc=$?
+  fi
+  cat "$RES/$name.txt"
+  return $rc
+}
+for s in $sections; do
+  left=$(( BUDGET - ($(date +%s) - T0) ))
+  if [ "${EST[$s]:-60}" -gt "$left" ]; then echo "== skip $s (estimate ${EST[$s]:-60} s > $left s left)"; skipped="$skipped $s"; continue; fi
+  t0=$(date +%s); echo "== section $s ($(date -u +%T), $left s left)"
+  case "$s" in
+    kernels) timeout 120 "$BIN/gpu_profile" kernels --json "$RES/kernels.json" > "$RES/kernels.txt" 2>&1; rc=$?; tail -40 "$RES/kernels.txt" ;;
+    guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;
+    o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
+    profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;
+    bench_*) m=${s#bench_}; bench "$s" --model "$m" --mode ablation --replans 50 ${FORCE[$m]}; rc=$? ;;
+    natural_*) m=${s#natural_}; bench "$s" --model "$m" --mode stateful --replans 50; rc=$? ;;
+    nocache_*) m=${s#nocache_}; WAMACHINE_PARAM_CACHE=0 bench "$s" --model "$m" --mode native --replans 10; rc=$? ;;
+    concurrent) bench "$s" --model cosmos --mode stateful --replans 50 --execution concurrent --exec-ms 100 ${FORCE[cosmos]}; rc=$? ;;
+    *) echo "unknown section $s"; rc=2 ;;
+  esac
+  echo "== section $s: rc=$rc, $(( $(date +%s) - t0 )) s"
+  cp "$OUT/log.txt" "$RES/log.txt" 2>/dev/null; tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null
+done
+echo "==== done in $(( $(date +%s) - T0 )) s; skipped:${skipped:- none}"
+grep -hE "^(native|stateful|no_tr|no_or|no_rr) " "$RES"/bench_*.txt "$RES"/natural_*.txt 2>/dev/null | head -0
+cp "$OUT/log.txt" "$RES/log.txt" 2>/dev/null; tar czf "$OUT/results.tgz" -C "$RES" .

@@ -1,0 +1,87 @@
+//! The DiT clock of a device: wall-clock spans on the CPU (the engine's default, exact there:
+//! candle's CPU calls are synchronous), CUDA events on the model's stream on a GPU.
+//!
+//! On a GPU the clock also counts the CUDA driver calls made inside its spans (host↔device
+//! copies, synchronizations, kernel launches) when the driver-call interposer
+//! `benches/gpu/copycount.c` is preloaded: the "no host↔device copies inside the denoising loop"
+//! check of issue 9.
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::Result;
+use candle_core::Device;
+use wamachine_stateful::{Engine, WamModel};
+
+/// Driver calls inside the DiT spans since the last [`SpanCopies::take`].
+#[derive(Clone, Default)]
+pub struct SpanCopies {
+    #[cfg(feature = "cuda")]
+    inner: Arc<Mutex<wamachine_core::cuda::CopyCounts>>,
+    #[cfg(not(feature = "cuda"))]
+    inner: Arc<Mutex<()>>,
+}
+
+impl SpanCopies {
+    /// The counts since the last take, `None` without the interposer (or on a CPU build).
+    #[cfg(feature = "cuda")]
+    pub fn take(&self) -> Option<wamachine_core::cuda::CopyCounts> {
+        wamachine_core::cuda::copy_counts()?;
+        Some(std::mem::take(&mut *self.inner.lock().expect("span copy counter")))
+    }
+}
+
+/// Gives the engine the clock of `device`; on a GPU also the counter of the driver calls
+/// inside the clock's spans.
+#[cfg(feature = "cuda")]
+pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine<M>, Option<SpanCopies>)> {
+    use wamachine_core::cuda::{copy_counts, CopyCounts, EventClock};
+
+    /// `wamachine_core::cuda::EventClock` as the engine's `DitClock`, counting driver calls
+    /// between `begin` and `end`.
+    struct CudaClock {
+        events: EventClock,
+        copies: SpanCopies,
+        open: Option<CopyCounts>,
+    }
+
+    impl wamachine_stateful::DitClock for CudaClock {
+        fn begin(&mut self) {
+            self.events.begin();
+            if self.open.is_none() {
+                self.open = copy_counts();
+            }
+        }
+        fn end(&mut self) {
+            self.events.end();
+            if let (Some(start), Some(now)) = (self.open.take(), copy_counts()) {
+                self.copies.inner.lock().expect("span copy counter").add(&now.since(&start));
+            }
+        }
+        fn take_ms(&mut self) -> f64 {
+            self.events.take_ms()
+        }
+    }
+
+    if device.is_cuda() {
+        let copies = SpanCopies::default();
+        let clock = CudaClock { events: EventClock::new(device)?, copies: copies.clone(), open: None };
+        Ok((engine.with_clock(Box::new(clock)), Some(copies)))
+    } else {
+        Ok((engine, None))
+    }
+}
+
+/// Gives the engine the clock of `device` (a CPU-only build: the default wall clock).
+#[cfg(not(feature = "cuda"))]
+pub fn attach<M: WamModel>(engine: Engine<M>, _device: &Device) -> Result<(Engine<M>, Option<SpanCopies>)> {
+    Ok((engine, None))
+}
+
+/// What the clock measures, for the output.
+pub fn describe(device: &Device) -> &'static str {
+    if device.is_cuda() {
+        "CUDA-event time of the DiT spans"
+    } else {
+        "wall time of the DiT spans (CPU calls are synchronous)"
+    }
+}

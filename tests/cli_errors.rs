@@ -1,0 +1,102 @@
+//! Bad invocations: one line on stderr naming what, where and what to do; non-zero exit.
+
+use std::process::Command;
+
+fn wamachine(args: &[&str]) -> (Option<i32>, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn one_line_error(args: &[&str]) -> String {
+    let (code, _, err) = wamachine(args);
+    assert!(code.is_some_and(|c| c != 0), "{args:?} must fail: {err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+    assert!(err.starts_with("error: "), "{err}");
+    err.trim_end().to_string()
+}
+
+#[test]
+fn malformed_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("broken.safetensors");
+    std::fs::write(
+        &path,
+        b"\x40\x00\x00\x00\x00\x00\x00\x00{\"a\": {\"dtype\": \"F32\", \"shape\": [2], \"data_offsets\": [0, 8]",
+    )
+    .unwrap();
+    let err = one_line_error(&["inspect", "--checkpoint", path.to_str().unwrap()]);
+    assert!(err.contains(path.to_str().unwrap()) && err.contains("corrupt or truncated"), "{err}");
+    let text = dir.path().join("notes.txt");
+    std::fs::write(&text, "hello").unwrap();
+    let err = one_line_error(&["inspect", "--checkpoint", text.to_str().unwrap()]);
+    assert!(err.contains("not a checkpoint"), "{err}");
+    let err = one_line_error(&["bench", "--model", "cosmos", "--checkpoint", path.to_str().unwrap()]);
+    assert!(err.contains("loading cosmos from") && err.contains("corrupt or truncated"), "{err}");
+}
+
+#[test]
+fn wrong_model_name() {
+    let err = one_line_error(&["bench", "--model", "gpt"]);
+    assert!(
+        err.contains("invalid value 'gpt' for '--model <MODEL>'") && err.contains("cosmos, fastwam, motus"),
+        "{err}"
+    );
+    assert!(err.contains("--help"), "{err}");
+    let err = one_line_error(&["demo", "--model", "cosmo"]);
+    assert!(err.contains("similar value exists: 'cosmos'"), "{err}");
+}
+
+#[test]
+fn bad_profile_value() {
+    let err = one_line_error(&["bench", "--model", "cosmos", "--replans", "1", "--set", "rr.gamma_cos=1.5"]);
+    assert!(
+        err.contains("profile override `rr.gamma_cos=1.5`: profile.rr.gamma_cos: must be in [-1, 1], got 1.5"),
+        "{err}"
+    );
+    let err = one_line_error(&["bench", "--model", "cosmos", "--replans", "1", "--set", "rr.gama_cos=0.9"]);
+    assert!(err.contains("unknown key `gama_cos`"), "{err}");
+    let err = one_line_error(&["bench", "--model", "cosmos", "--set", "or.force=sometimes"]);
+    assert!(err.contains("profile.or.force"), "{err}");
+}
+
+#[test]
+fn bad_device_and_numbers() {
+    let err = one_line_error(&["bench", "--model", "cosmos", "--device", "tpu"]);
+    assert!(err.contains("unknown device `tpu`"), "{err}");
+    let err = one_line_error(&["bench", "--model", "cosmos", "--replans", "0"]);
+    assert!(err.contains("--replans"), "{err}");
+    let err = one_line_error(&["bench", "--model", "cosmos", "--replans", "many"]);
+    assert!(err.contains("invalid value 'many'"), "{err}");
+}
+
+#[test]
+fn help_is_complete() {
+    let (code, out, _) = wamachine(&["--help"]);
+    assert_eq!(code, Some(0));
+    for cmd in ["demo", "bench", "inspect", "verify"] {
+        assert!(out.lines().any(|l| l.trim_start().starts_with(cmd)), "{cmd} in --help:\n{out}");
+    }
+    let (code, out, _) = wamachine(&["bench", "--help"]);
+    assert_eq!(code, Some(0));
+    for flag in [
+        "--model",
+        "--size",
+        "--mode",
+        "--replans",
+        "--device",
+        "--dtype",
+        "--checkpoint",
+        "--json",
+        "--plot",
+        "--set",
+        "--config",
+    ] {
+        assert!(out.contains(flag), "{flag} in bench --help:\n{out}");
+    }
+    let (_, out, _) = wamachine(&["inspect", "--help"]);
+    assert!(out.contains("--checkpoint"), "{out}");
+}
