@@ -1,0 +1,6 @@
+//! Arbitrary bytes as a whole checkpoint file (seeded with safetensors files).
+#![no_main]
+
+mod common;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| common::exercise(data));
