@@ -1290,6 +1290,8 @@ mod gpu {
             r["gpu_ms"], r["wall_ms"]
         );
         let peak = cuda::memory(dev)?.peak_used_bytes;
-        Ok(json!({ "tokens": len, "image_tokens": merged, "weights_bytes": bytes, "peak_pool_bytes": peak, "forward": r }))
+        Ok(
+            json!({ "tokens": len, "image_tokens": merged, "weights_bytes": bytes, "peak_pool_bytes": peak, "forward": r }),
+        )
     }
 }
