@@ -6,6 +6,7 @@
 //! `benches/gpu/copycount.c` is preloaded: the "no host↔device copies inside the denoising loop"
 //! check of issue 9.
 
+#[cfg(feature = "cuda")]
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
@@ -17,8 +18,6 @@ use wamachine_stateful::{Engine, WamModel};
 pub struct SpanCopies {
     #[cfg(feature = "cuda")]
     inner: Arc<Mutex<wamachine_core::cuda::CopyCounts>>,
-    #[cfg(not(feature = "cuda"))]
-    inner: Arc<Mutex<()>>,
 }
 
 impl SpanCopies {
