@@ -265,7 +265,6 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use wamachine_core::golden::Golden;
-    use wamachine_stateful::metrics::{native_layer_evals_per_replan, predicted_layer_evals};
     use wamachine_stateful::safety::During;
     use wamachine_stateful::*;
 
@@ -299,31 +298,7 @@ mod tests {
         p
     }
 
-    fn run(
-        profile: Profile,
-        horizon: usize,
-        faults: &[Fault],
-        compare_native: bool,
-    ) -> (EpisodeReport, Recording<SyntheticEnv>) {
-        let policy = policy();
-        let mut env = SyntheticConfig::for_model(policy.spec());
-        env.horizon = horizon;
-        let mut rec = Recording::new(SyntheticEnv::new(env));
-        let mut engine = Engine::new(policy, profile).unwrap();
-        for f in faults {
-            engine.inject(*f);
-        }
-        let cfg = EpisodeConfig {
-            episode: EPISODE,
-            seed: SEED,
-            execution: Execution::Concurrent,
-            forecast: Forecast::Source,
-            compare_native,
-            max_replans: usize::MAX,
-        };
-        let (_, report) = run_episode(engine, &mut rec, cfg).unwrap();
-        (report, rec)
-    }
+    const HARNESS: conformance::Harness = conformance::Harness { seed: SEED, episode: EPISODE };
 
     /// The crate's own native IDM replan (`idm::replan`) of an observation with the noise of
     /// replan `t` (video drawn first, then actions).
@@ -340,38 +315,21 @@ mod tests {
 
     #[test]
     fn stateful_equals_native_bit_for_bit_when_everything_rejects() {
-        let (report, rec) = run(profile(&["mechanisms.tr=false", "or.force=reject", "rr.force=reject"]), 6, &[], false);
         let p = policy();
-        assert_eq!(rec.executed.len(), 6);
-        for (t, (obs, got)) in rec.observations.iter().zip(&rec.executed).enumerate() {
-            assert_eq!(got, &native(&p, obs, t), "replan {t}");
-        }
+        let report =
+            HARNESS.assert_native_when_everything_rejects(policy(), profile(&[]), 6, |obs, t| native(&p, obs, t));
         // no_tr keeps the native rebinding stage: every rejected prefix ran 6 video calls (the
         // last record also holds the prefix nobody consumed).
         for r in &report.records[1..] {
-            assert_eq!(r.path, ReplanPath::RejectedPrefix);
             let extra = if r.unconsumed_prefix { 6 } else { 0 };
             let counts = (r.branches[0].anticipatory_steps, r.branches[0].steps, r.branches[1].steps);
             assert_eq!(counts, (6 + extra, 16 + extra, 10));
         }
-        assert!(report.records.iter().map(|r| r.rr_attempts()).sum::<usize>() > 0);
     }
 
     #[test]
     fn layer_evaluations_drop_as_the_profile_predicts() {
-        let p = profile(&[]);
-        let spec = policy().spec().clone();
-        let (report, rec) = run(p.clone(), 16, &[], true);
-        let recs = &report.records;
-        let reported: usize = recs.iter().map(|r| r.layer_evals).sum();
-        assert_eq!(reported, predicted_layer_evals(&p, &spec, recs).unwrap());
-        let m = report.mode_report();
-        let native_evals = native_layer_evals_per_replan(&p, &spec) as f64;
-        assert!(m.layer_evals_per_replan < native_evals, "{} vs {native_evals}", m.layer_evals_per_replan);
-        assert!(recs.iter().any(|r| r.path == ReplanPath::AcceptedPrefix));
-        assert!(rec.executed.iter().flatten().all(|v| v.is_finite()));
-        assert!(m.action_rmse_vs_native.is_some_and(f64::is_finite));
-        println!("fastwam (golden tiny): native {native_evals} layer evals/replan; {}", m.to_json());
+        let (report, _) = HARNESS.assert_layer_accounting(policy(), profile(&[]), 16);
         println!("{:?}", ModeDetails::aggregate(std::slice::from_ref(&report)));
     }
 
@@ -385,23 +343,10 @@ mod tests {
             Fault { replan: 2, target: FaultTarget::Endpoint { branch: 1, track: 0 } },
             Fault { replan: 5, target: FaultTarget::MiddleResidual { branch: 0, during: During::Prefix } },
         ];
-        let (report, rec) =
-            run(profile(&["rr.force=reject", "or.force=accept", "or.kappa_max=100"]), 7, &faults, false);
-        let events: Vec<(usize, NonFiniteSource)> =
-            report.records.iter().flat_map(|r| r.non_finite.iter().map(|e| (e.replan, e.source))).collect();
-        assert_eq!(
-            events,
-            vec![
-                (1, NonFiniteSource::ModelOutput),
-                (3, NonFiniteSource::Endpoint),
-                (5, NonFiniteSource::MiddleResidual)
-            ]
-        );
+        let expected =
+            [(1, NonFiniteSource::ModelOutput), (3, NonFiniteSource::Endpoint), (5, NonFiniteSource::MiddleResidual)];
         let p = policy();
-        for t in [1, 3, 5] {
-            assert_eq!(report.records[t].path, ReplanPath::Fallback);
-            assert_eq!(rec.executed[t], native(&p, &rec.observations[t], t), "replan {t}");
-        }
-        assert!(rec.executed.iter().flatten().all(|v| v.is_finite()));
+        let profile = profile(&["rr.force=reject", "or.force=accept", "or.kappa_max=100"]);
+        HARNESS.assert_fallbacks(policy(), profile, 7, &faults, &expected, |obs, t| native(&p, obs, t));
     }
 }

@@ -14,7 +14,8 @@
 //! - [`Engine`]: composes them over any [`WamModel`]; [`Episode`] drives it in a closed loop,
 //!   with the anticipatory prefix on a worker thread;
 //! - [`Profile`]: the per-model numbers (`models/<id>.toml` `[profile]`), validated, overridable;
-//! - [`metrics`]: the per-replan records and the bench/eval mode report.
+//! - [`metrics`]: the per-replan records and the bench/eval mode report;
+//! - [`conformance`]: the checks every model adapter runs on its golden config.
 //!
 //! # Usage
 //! ```ignore
@@ -59,6 +60,7 @@
 //!   runs the prefix inside `anticipate`, outside the O2A window (as the concurrent worker does
 //!   while the actions execute).
 
+pub mod conformance;
 pub mod engine;
 pub mod episode;
 pub mod error;
