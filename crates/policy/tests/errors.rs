@@ -1,0 +1,96 @@
+//! Malformed observations and statistics give errors that name the bad thing, before any
+//! model work.
+
+mod common;
+
+use serde_json::json;
+use wamachine_policy::{tiny, DatasetStats, Image, Policy, PolicyError, RawObservation};
+use wamachine_stateful::Mode;
+
+fn message(r: Result<impl std::fmt::Debug, PolicyError>) -> String {
+    r.expect_err("must fail").to_string()
+}
+
+#[test]
+fn cosmos_observation_errors_name_camera_and_state() {
+    let mut p = tiny::cosmos(3, Mode::Native).unwrap();
+    let e = message(p.act(&common::cosmos_obs(0)));
+    assert!(e.contains("act before reset"), "{e}");
+    p.reset("pick up the black bowl").unwrap();
+
+    let good = common::cosmos_obs(0);
+    let wrong_size = good.clone().with_camera("primary", common::frame(41, 40, 0, 0));
+    let e = message(p.act(&wrong_size));
+    assert!(e.contains("camera `primary`") && e.contains("41×40") && e.contains("expected 40×40"), "{e}");
+
+    let rgba = Image::from_u8(40, 40, 4, &[7; 40 * 40 * 4]).unwrap();
+    let e = message(p.act(&good.clone().with_camera("wrist", rgba)));
+    assert!(e.contains("camera `wrist`") && e.contains("4 channels"), "{e}");
+
+    let mut no_wrist = RawObservation::new(good.state.clone());
+    no_wrist = no_wrist.with_camera("primary", common::frame(40, 40, 0, 0));
+    let e = message(p.act(&no_wrist));
+    assert!(e.contains("no camera `wrist`") && e.contains("primary, wrist"), "{e}");
+
+    let mut nan = good.clone();
+    nan.state[3] = f64::NAN;
+    let e = message(p.act(&nan));
+    assert!(e.contains("robot state") && e.contains("entry 3 is NaN"), "{e}");
+
+    let mut short = good.clone();
+    short.state.pop();
+    let e = message(p.act(&short));
+    assert!(e.contains("8 values") && e.contains("expects 9"), "{e}");
+
+    // nothing above reached the engine: the next good observation is replan 0
+    let c = p.act(&good).unwrap();
+    assert_eq!((c.replan, c.shape.clone()), (0, vec![16, 7]));
+}
+
+#[test]
+fn missing_or_bad_statistics_are_named() {
+    let s = DatasetStats::from_value(
+        "libero_dataset_statistics.json",
+        json!({"proprio_min": vec![0.0; 9], "proprio_max": vec![1.0; 9]}),
+    );
+    let e = message(tiny::cosmos_kit(1, &s).map(|_| ()));
+    assert!(e.contains("libero_dataset_statistics.json") && e.contains("actions_min"), "{e}");
+
+    let s = DatasetStats::from_value(
+        "stats.json",
+        json!({"proprio_min": vec![0.0; 9], "proprio_max": vec![1.0; 8], "actions_min": vec![0.0; 7], "actions_max": vec![1.0; 7]}),
+    );
+    let e = message(tiny::cosmos_kit(1, &s).map(|_| ()));
+    assert!(e.contains("9 / 8 entries") && e.contains("9 dimensions"), "{e}");
+
+    // Fast-WAM: the proprio range is there, the action range is not
+    let s =
+        DatasetStats::from_value("fastwam_stats.json", json!({"proprio": {"min": vec![0.0; 8], "max": vec![1.0; 8]}}));
+    let e = message(tiny::fastwam_kit(1, &s).map(|_| ()));
+    assert!(e.contains("fastwam_stats.json") && e.contains("missing field") && e.contains("action"), "{e}");
+    let e = message(DatasetStats::from_file("/nonexistent/libero_dataset_statistics.json"));
+    assert!(e.contains("cannot read"), "{e}");
+}
+
+#[test]
+fn fastwam_and_motus_observation_errors() {
+    let mut f = tiny::fastwam(3, Mode::Native).unwrap();
+    f.reset("pick up the black bowl").unwrap();
+    let mut inf = common::fastwam_obs(0);
+    inf.state[0] = f64::INFINITY;
+    let e = message(f.act(&inf));
+    assert!(e.contains("entry 0 is inf"), "{e}");
+    let e = message(f.act(&common::fastwam_obs(0).with_camera("wrist", common::frame(64, 72, 0, 0))));
+    assert!(e.contains("camera `wrist`") && e.contains("64×72"), "{e}");
+
+    let mut m = tiny::motus(3, Mode::Native).unwrap();
+    m.reset("stack the cups").unwrap();
+    let e = message(m.act(&common::motus_obs(0).with_camera("head", common::frame(24, 30, 0, 0))));
+    assert!(e.contains("camera `head`") && e.contains("24×30"), "{e}");
+    let e = message(m.act(&RawObservation::new(common::state(14, 0))));
+    assert!(e.contains("no camera `head`") && e.contains("left_wrist"), "{e}");
+    let mut bad = common::motus_obs(0);
+    bad.state.push(0.0);
+    let e = message(m.act(&bad));
+    assert!(e.contains("15 values") && e.contains("expects 14"), "{e}");
+}
