@@ -47,4 +47,4 @@ pub use model::{Inputs, Qwen3VL};
 pub use position::{Grid, InputError, MRope, RopeIndex};
 pub use processor::{text_then_image_turn, ImageProcessor, Normalize, Processor, ProcessorError, RgbImage};
 pub use tap::{Probe, Tap};
-pub use verify::verify;
+pub use verify::{verify, verify_on};

@@ -55,8 +55,20 @@ pub const QWEN3VL_ROWS: RowNames = RowNames {
 /// Builds the golden model from `config.json` and `weights.safetensors` (strictly, f32, CPU),
 /// runs every recorded computation and checks every golden tensor.
 pub fn verify(golden: &Golden, report: &mut Report) -> std::result::Result<(), VerifyError> {
+    verify_on(golden, report, DType::F32, &Device::Cpu)
+}
+
+/// [`verify`] with the model in `dtype` on `device` (e.g. the bf16 speed path on a GPU); the
+/// image processor and the position ids stay on the host. Only f32 is expected to meet the
+/// CONVENTIONS.md tolerances.
+pub fn verify_on(
+    golden: &Golden,
+    report: &mut Report,
+    dtype: DType,
+    device: &Device,
+) -> std::result::Result<(), VerifyError> {
     let cfg = Config::from_golden_json(golden.config()).map_err(|e| VerifyError::Config(e.to_string()))?;
-    let model = load(&cfg, golden.dir().join("weights.safetensors"), DType::F32, &Device::Cpu)?;
+    let model = load(&cfg, golden.dir().join("weights.safetensors"), dtype, device)?;
     let get = |name: &str| golden.tensor(name).cloned();
 
     // the slow processor with resizing off, as the golden run

@@ -176,6 +176,7 @@ fn bf16_speed_path_tracks_f32() {
     let bf16 = model(DType::BF16).forward(&inp).unwrap();
     assert_eq!(bf16.dtype(), DType::BF16);
     let (_, rel) = compare(&bf16, &f32).unwrap();
+    println!("qwen3vl bf16 vs f32 last hidden state: rel_l2 {rel:.3e}");
     assert!(rel < 2e-2, "bf16 vs f32: {rel}");
 }
 

@@ -34,4 +34,4 @@ pub use umt5::{
     key_mask, relative_position_bucket, relative_position_buckets, Attention, Block, FeedForward, LoadError,
     RelativeBias, Umt5Encoder,
 };
-pub use verify::{load_golden, verify};
+pub use verify::{load_golden, verify, verify_on};

@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use wamachine_core::golden::{Golden, Kind, Report, VerifyError};
 
 use crate::config::Config;
@@ -25,29 +25,37 @@ use crate::umt5::{key_mask, LoadError, Umt5Encoder};
 /// Expects the golden opened on `wan_io.safetensors` (`Golden::open_with(dir, "wan_io.safetensors")`);
 /// the HF `io.safetensors` has the same names and values.
 pub fn verify(golden: &Golden, report: &mut Report) -> Result<(), VerifyError> {
+    verify_on(golden, report, DType::F32, &Device::Cpu)
+}
+
+/// [`verify`] with the model in `dtype` on `device` (e.g. the bf16 speed path on a GPU; the
+/// golden inputs fed between layers are cast to `dtype`). Only f32 is expected to meet the
+/// CONVENTIONS.md tolerances.
+pub fn verify_on(golden: &Golden, report: &mut Report, dtype: DType, device: &Device) -> Result<(), VerifyError> {
     let cfg = Config::from_golden_json(golden.config()).map_err(|e| VerifyError::Config(e.to_string()))?;
-    let model = load_golden(golden.dir(), &cfg, DType::F32, &Device::Cpu)?;
+    let model = load_golden(golden.dir(), &cfg, dtype, device)?;
     let single = Kind::SingleCall;
-    let ids = golden.tensor("input_ids")?;
-    let mask = golden.tensor("attention_mask")?;
+    let fed = |name: &str| -> Result<Tensor, VerifyError> { Ok(golden.tensor(name)?.to_device(device)?) };
+    let ids = fed("input_ids")?;
+    let mask = fed("attention_mask")?;
     report.input(golden, "input_ids")?;
     report.input(golden, "attention_mask")?;
 
-    report.check(golden, "embeddings", &model.embed(ids)?, single)?;
+    report.check(golden, "embeddings", &model.embed(&ids)?, single)?;
     let (_, len) = ids.dims2()?;
     let buckets = model.buckets(len)?;
     report.check(golden, "relative_position_bucket", &buckets, single)?;
-    let key_mask = key_mask(mask)?;
-    let mut input = golden.tensor("embeddings")?.clone();
+    let key_mask = key_mask(&mask)?;
+    let mut input = fed("embeddings")?.to_dtype(dtype)?;
     for (i, block) in model.blocks().iter().enumerate() {
         report.check(golden, &format!("layer.{i}.position_bias"), &block.position_bias(&buckets)?, single)?;
         let (h, y) = block.forward_parts(&input, &buckets, Some(&key_mask))?;
         report.check(golden, &format!("layer.{i}.attn_residual"), &h, single)?;
         let output = format!("layer.{i}.output");
         report.check(golden, &output, &y, single)?;
-        input = golden.tensor(&output)?.clone();
+        input = fed(&output)?.to_dtype(dtype)?;
     }
-    report.check(golden, "last_hidden_state", &model.forward(ids, Some(mask))?, single)?;
+    report.check(golden, "last_hidden_state", &model.forward(&ids, Some(&mask))?, single)?;
     Ok(())
 }
 

@@ -20,7 +20,7 @@ fn worst(report: &Report, group: &str) -> (f64, String, f64) {
         .rows()
         .filter(|(n, _)| n.contains(group))
         .filter_map(|(n, r)| r.rel_l2.map(|e| (e, n.to_string(), r.max_abs.unwrap_or(0.0))))
-        .fold((0.0, String::new(), 0.0), |a, b| if b.0 > a.0 { b } else { a })
+        .fold((-1.0, String::new(), 0.0), |a, b| if b.0 > a.0 { b } else { a })
 }
 
 #[test]
