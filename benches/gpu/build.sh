@@ -12,8 +12,28 @@ rm -rf /tmp/wam-pack && mkdir -p /tmp/wam-pack
 cp "$bin" /tmp/wam-pack/gpu_profile
 cp "$CARGO_TARGET_DIR/release/wamachine" /tmp/wam-pack/wamachine
 gcc -O2 -Wall -shared -fPIC -o /tmp/wam-pack/libcopycount.so benches/gpu/copycount.c -ldl
-rm -rf .gpu
-bash "${GPU_SHARED:-/work/shared/gpu}/pack-gpu.sh" /tmp/wam-pack/gpu_profile /tmp/wam-pack/wamachine /tmp/wam-pack/libcopycount.so
+# xz, not pack-gpu.sh's gzip: two CUDA binaries gzipped (30 MB) + the tracked tree (41 MB, most of
+# it tests/golden) exceed what a `run` call carries (64 MiB); xz halves the binaries. unpack.sh
+# decompresses with python3's lzma (present on the GPU machine; xz may not be).
+rm -rf .gpu && mkdir -p .gpu
+grep -qxF "/.gpu/" .git/info/exclude 2>/dev/null || echo "/.gpu/" >> .git/info/exclude
+for f in /tmp/wam-pack/*; do xz -T2 -6 -c "$f" > ".gpu/$(basename "$f").xz"; done
+cat > .gpu/unpack.sh <<'UNPACK'
+#!/usr/bin/env bash
+set -e
+here="$(cd "$(dirname "$0")" && pwd)"; mkdir -p /tmp/gpu-bin
+python3 - "$here" <<'PY'
+import lzma, os, sys
+here = sys.argv[1]
+for n in os.listdir(here):
+    if n.endswith(".xz"):
+        dst = os.path.join("/tmp/gpu-bin", n[:-3])
+        with lzma.open(os.path.join(here, n)) as src, open(dst, "wb") as out:
+            out.write(src.read())
+        os.chmod(dst, 0o755)
+PY
+du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
+UNPACK
 cp benches/gpu/run.sh .gpu/run.sh
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO

@@ -7,6 +7,8 @@
 #   o2a            O2A breakdown: VAE encode/decode per model, Motus's Qwen3-VL pass (full size)
 #   bench_<m>      wamachine bench --size full --device cuda --dtype bf16 --mode ablation
 #                  --replans 50, acceptance FORCED to the paper's rates (or.force / rr.force)
+#   stateful_<m>   --mode stateful (native + stateful) --replans 50, acceptance FORCED (the
+#                  short form of bench_<m> when device time is scarce)
 #   natural_<m>    the same, --mode stateful, gates NATURAL (seeded random weights' own rates)
 #   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off (finding 1)
 #   concurrent     cosmos --mode stateful, forced rates, prefix on the worker thread while the
@@ -32,9 +34,10 @@ declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816
                    [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
 declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60 [concurrent]=40
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
+                 [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
-all="kernels guard o2a bench_cosmos bench_fastwam bench_motus natural_cosmos natural_fastwam natural_motus nocache_cosmos nocache_fastwam nocache_motus concurrent profile"
+all="guard bench_cosmos bench_fastwam bench_motus o2a natural_cosmos natural_fastwam natural_motus nocache_cosmos kernels nocache_fastwam nocache_motus concurrent profile"
 sections="${*:-$all}"
 skipped=""
 bench() { # name, args...  (interposer preloaded; repeated without it on failure)
@@ -61,6 +64,7 @@ for s in $sections; do
     o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
     profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;
     bench_*) m=${s#bench_}; bench "$s" --model "$m" --mode ablation --replans 50 ${FORCE[$m]}; rc=$? ;;
+    stateful_*) m=${s#stateful_}; bench "$s" --model "$m" --mode stateful --replans 50 ${FORCE[$m]}; rc=$? ;;
     natural_*) m=${s#natural_}; bench "$s" --model "$m" --mode stateful --replans 50; rc=$? ;;
     nocache_*) m=${s#nocache_}; WAMACHINE_PARAM_CACHE=0 bench "$s" --model "$m" --mode native --replans 10; rc=$? ;;
     concurrent) bench "$s" --model cosmos --mode stateful --replans 50 --execution concurrent --exec-ms 100 ${FORCE[cosmos]}; rc=$? ;;

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use wamachine_stateful::Mode;
 
 use super::report;
-use super::run::{run_modes, ExecutionArg, RunOptions};
+use super::run::{run_modes_gpu, ExecutionArg, RunOptions};
 use super::zoo::{build, BuildOptions, DtypeArg, ModelId, Size, Weights};
 
 /// Which modes to run.
@@ -184,7 +184,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let per_mode = args.replans as u64 * args.episodes;
     let mut done_modes = 0u64;
     let mut last = None;
-    let runs = run_modes(model, &modes, &run_opts, &mut |mode, r| {
+    let (runs, gpu): (Vec<_>, Vec<_>) = run_modes_gpu(model, &modes, &run_opts, &mut |mode, r| {
         if last != Some(mode) {
             if last.is_some() {
                 done_modes += 1;
@@ -193,7 +193,9 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         }
         bar.set_position(done_modes * per_mode + (r as u64).min(per_mode));
         bar.set_message(format!("{} replan {r}", mode.key()));
-    })?;
+    })?
+    .into_iter()
+    .unzip();
     bar.finish_and_clear();
 
     println!();
@@ -202,9 +204,9 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     for run in &runs {
         println!("  {:<8} paths: {} ({:.1} s)", run.mode.key(), report::paths_line(run), run.seconds);
     }
-    print!("{}", report::gpu_lines(&runs));
+    print!("{}", report::gpu_lines(&runs, &gpu));
     if let Some(path) = &args.gpu_json {
-        let json = report::gpu_json(args.model.as_str(), &device, &runs);
+        let json = report::gpu_json(args.model.as_str(), &device, &runs, &gpu);
         let text = serde_json::to_string_pretty(&json).expect("plain JSON");
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
         println!("  GPU JSON: {}", path.display());

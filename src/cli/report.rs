@@ -208,19 +208,19 @@ pub fn paths_line(run: &ModeRun) -> String {
     d.paths.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
 }
 
-/// `{"model","device","card","modes":{key: ModeRun::gpu}}`: the GPU facts of each mode (peak
-/// memory, driver calls), beside the CONVENTIONS bench JSON.
-pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun]) -> Value {
+/// `{"model","device","card","modes":{key: facts}}`: the GPU facts of each mode (peak memory,
+/// driver calls; `gpu[i]` belongs to `runs[i]`), beside the CONVENTIONS bench JSON.
+pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Value>]) -> Value {
     let modes: Map<String, Value> =
-        runs.iter().map(|r| (r.mode.key().to_string(), r.gpu.clone().unwrap_or(Value::Null))).collect();
+        runs.iter().zip(gpu).map(|(r, g)| (r.mode.key().to_string(), g.clone().unwrap_or(Value::Null))).collect();
     json!({ "model": model, "device": device_name(device), "card": card(device), "modes": modes })
 }
 
 /// One line per mode with its GPU facts (nothing on the CPU).
-pub fn gpu_lines(runs: &[ModeRun]) -> String {
+pub fn gpu_lines(runs: &[ModeRun], gpu: &[Option<Value>]) -> String {
     let mut out = String::new();
-    for run in runs {
-        let Some(g) = &run.gpu else { continue };
+    for (run, g) in runs.iter().zip(gpu) {
+        let Some(g) = g else { continue };
         let gib = |k: &str| g[k].as_u64().map_or("-".into(), |b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64));
         let calls = |k: &str| {
             let c = &g[k];
@@ -239,7 +239,7 @@ pub fn gpu_lines(runs: &[ModeRun]) -> String {
             )
         };
         out.push_str(&format!(
-            "  {:<8} GPU: peak pool {} (reserved {}), device used {}; param cache {}; per replan inside DiT spans: {}; per replan in all{}: {}\n",
+            "  {:<8} GPU: peak pool {} (reserved {}), device used {}; param cache {}; per replan inside DiT spans: {}; per replan in all{}: {}; engine gate/result reads per replan {}\n",
             run.mode.key(),
             gib("peak_pool_used_bytes"),
             gib("peak_pool_reserved_bytes"),
@@ -252,6 +252,7 @@ pub fn gpu_lines(runs: &[ModeRun]) -> String {
                 ""
             },
             calls("per_replan_total"),
+            g["engine_host_reads_per_replan"].as_f64().map_or("-".into(), |v| format!("{v:.1}")),
         ));
     }
     out

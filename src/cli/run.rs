@@ -45,8 +45,6 @@ pub struct ModeRun {
     pub mode: Mode,
     pub episodes: Vec<EpisodeReport>,
     pub seconds: f64,
-    /// On a GPU: peak memory of the mode and the driver-call counts ([`gpu::Tracker`]).
-    pub gpu: Option<serde_json::Value>,
 }
 
 impl ModeRun {
@@ -87,6 +85,17 @@ pub fn run_modes(
     opts: &RunOptions,
     tick: &mut dyn FnMut(Mode, usize),
 ) -> Result<Vec<ModeRun>> {
+    Ok(run_modes_gpu(model, modes, opts, tick)?.into_iter().map(|(run, _)| run).collect())
+}
+
+/// [`run_modes`], each mode with its GPU facts on a CUDA device (peak memory, driver-call
+/// counts: see `gpu::Tracker`; `None` on the CPU).
+pub fn run_modes_gpu(
+    model: AnyModel,
+    modes: &[Mode],
+    opts: &RunOptions,
+    tick: &mut dyn FnMut(Mode, usize),
+) -> Result<Vec<(ModeRun, Option<serde_json::Value>)>> {
     let id = model.id();
     crate::with_model!(model, b => run_generic(b.policy, &b.profile, modes, opts, tick))
         .with_context(|| format!("running {id}"))
@@ -98,7 +107,7 @@ fn run_generic<M: WamModel>(
     modes: &[Mode],
     opts: &RunOptions,
     tick: &mut dyn FnMut(Mode, usize),
-) -> Result<Vec<ModeRun>> {
+) -> Result<Vec<(ModeRun, Option<serde_json::Value>)>> {
     let device = policy.spec().device.clone();
     let mut env = SyntheticConfig::for_model(policy.spec());
     env.seed = opts.seed;
@@ -147,8 +156,9 @@ fn run_generic<M: WamModel>(
         }
         let seconds = started.elapsed().as_secs_f64();
         let replans: usize = reports.iter().map(|r| r.records.len()).sum();
-        let gpu = tracker.finish(replans, opts.compare_native && mode != Mode::Native)?;
-        runs.push(ModeRun { mode, episodes: reports, seconds, gpu });
+        let host_reads = ModeDetails::aggregate(&reports).host_reads_per_replan;
+        let gpu = tracker.finish(replans, host_reads, opts.compare_native && mode != Mode::Native)?;
+        runs.push((ModeRun { mode, episodes: reports, seconds }, gpu));
     }
     Ok(runs)
 }
@@ -235,8 +245,9 @@ mod gpu {
             Ok(())
         }
 
-        /// After a mode of `replans` replans: the JSON of its peak memory and driver calls.
-        pub fn finish(&mut self, replans: usize, with_reference: bool) -> Result<Option<Value>> {
+        /// After a mode of `replans` replans: the JSON of its peak memory and driver calls (beside
+        /// the engine's own count of its gate/result reads, `host_reads`).
+        pub fn finish(&mut self, replans: usize, host_reads: f64, with_reference: bool) -> Result<Option<Value>> {
             use serde_json::json;
             if !self.device.is_cuda() {
                 return Ok(None);
@@ -267,6 +278,7 @@ mod gpu {
                 "per_replan_inside_dit_spans": spans.as_ref().map(per),
                 "per_replan_total": total.as_ref().map(per),
                 "total_includes_untimed_native_reference": with_reference,
+                "engine_host_reads_per_replan": host_reads,
             })))
         }
     }
@@ -283,7 +295,7 @@ mod gpu {
         pub fn start(&mut self) -> Result<()> {
             Ok(())
         }
-        pub fn finish(&mut self, _replans: usize, _with_reference: bool) -> Result<Option<Value>> {
+        pub fn finish(&mut self, _replans: usize, _host_reads: f64, _with_reference: bool) -> Result<Option<Value>> {
             Ok(None)
         }
     }
