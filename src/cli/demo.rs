@@ -1,17 +1,21 @@
-//! `wamachine demo`: the main job on embedded defaults, no download — a short closed-loop
-//! episode in the synthetic environment, native then stateful, with a progress bar and the
-//! result table.
+//! `wamachine demo`: the main job on shipped defaults, no download — a short closed-loop
+//! episode, native then stateful, with a progress bar and the result table. Cosmos runs the
+//! tiny trained model (`models/tiny`) on the moving-target reacher (crates/sim); Fast-WAM and
+//! Motus run seeded random weights in the synthetic environment.
 
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use wamachine_stateful::Mode;
+use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions};
+use wamachine_sim::tiny::TinyModel;
+use wamachine_sim::{EpisodeSpec, Split};
+use wamachine_stateful::{Mode, Profile};
 
 use super::bench::progress_bar;
 use super::report;
-use super::run::{run_modes, ExecutionArg, RunOptions};
+use super::run::{run_modes, ExecutionArg, ModeRun, RunOptions};
 use super::zoo::{self, AnyModel, BuildOptions, ModelId, Size};
 
 /// Which model(s) the demo runs.
@@ -52,10 +56,6 @@ pub struct DemoArgs {
 }
 
 /// The embedded default of an architecture: seeded random weights at the tiny size.
-///
-/// Cosmos's default becomes the tiny *trained* model (crates/sim, `models/tiny/`) once it is
-/// shipped with the binary: replace the `ModelId::Cosmos` arm by its loader, e.g.
-/// `ModelId::Cosmos => tiny_trained(device)`.
 fn default_model(id: ModelId, device: &candle_core::Device, seed: u64) -> Result<AnyModel> {
     let opts = BuildOptions {
         model: id,
@@ -69,6 +69,66 @@ fn default_model(id: ModelId, device: &candle_core::Device, seed: u64) -> Result
     zoo::build(&opts)
 }
 
+/// A model's demo result: header, notes, the runs of every mode.
+type DemoRun = (String, Vec<String>, Vec<ModeRun>);
+
+/// Cosmos's demo: the tiny *trained* Cosmos-architecture model (`models/tiny`, crates/sim)
+/// on one held-out episode of the moving-target reacher (the real task as the runtime's
+/// observation source), native then stateful on the same seed and noise. `None` when the
+/// shipped checkpoint is not there (then the demo falls back to seeded random weights).
+fn trained_cosmos(
+    args: &DemoArgs,
+    device: &candle_core::Device,
+    tick: &mut dyn FnMut(Mode, usize),
+) -> Result<Option<DemoRun>> {
+    let dir = super::eval::default_model_dir();
+    if !dir.join("weights.safetensors").is_file() {
+        return Ok(None);
+    }
+    let model = TinyModel::load(&dir, device)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("loading the tiny trained model from {}", dir.display()))?;
+    let profile = Profile::from_file(dir.join("tiny.toml")).context("the tiny model's profile")?;
+    let episode = args.seed % 1000;
+    let opts = EvalOptions {
+        split: Split::Heldout,
+        first: episode,
+        episodes: 1,
+        seed: args.seed,
+        modes: vec![Mode::Native, Mode::Stateful],
+        compare_native: true,
+        max_replans: args.replans,
+        ..EvalOptions::default()
+    };
+    let mut runs = Vec::new();
+    let mut lines = Vec::new();
+    for &mode in &opts.modes {
+        let r = evaluate_mode(&model, &profile, mode, &opts, device, |_| ())
+            .with_context(|| format!("the tiny trained model, mode {}", mode.key()))?;
+        tick(mode, r.report.replans);
+        let outcome = match r.outcomes.first() {
+            Some(o) if o.success => format!("reached and held the target after {} steps", o.steps),
+            Some(o) => format!("failed (final distance {:.2})", o.final_distance),
+            None => format!("stopped after {} replans (--replans)", r.report.replans),
+        };
+        lines.push(format!("{:<8} episode: {outcome}", mode.key()));
+        runs.push(super::eval::mode_run(&r));
+    }
+    let file = model.file();
+    let header = format!(
+        "Cosmos Policy (cosmos, tiny: {} trained, {}) on the moving-target reacher, held-out episode {episode} ({:?} target)",
+        file.tiny.size_label(),
+        dir.display(),
+        EpisodeSpec::of(Split::Heldout, episode).goal
+    );
+    let mut notes = vec![
+        "weights trained on expert demonstrations (models/tiny/README.md); latents = patchified pixels (DCT codes)"
+            .to_string(),
+    ];
+    notes.extend(lines);
+    Ok(Some((header, notes, runs)))
+}
+
 pub fn run(args: DemoArgs) -> Result<ExitCode> {
     let started = Instant::now();
     let device = wamachine_core::device::parse(&args.device).context("--device")?;
@@ -77,12 +137,13 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
     }
     let ids = args.model.ids();
     let modes = [Mode::Native, Mode::Stateful];
+    println!("wamachine demo: up to {} replans of a closed-loop episode per model, native then stateful", args.replans);
     println!(
-        "wamachine demo: {} replans of a closed-loop episode in the synthetic environment, native then stateful",
-        args.replans
+        "  cosmos: the tiny trained model (models/tiny) on the moving-target reacher; fastwam, motus: embedded tiny \
+         models with seeded random weights in the synthetic environment (no download)"
     );
     println!(
-        "  embedded tiny models with seeded random weights (no download); device {} ({}); DiT time = {}",
+        "  device {} ({}); DiT time = {}",
         report::device_name(&device),
         report::card(&device),
         super::clock::describe(&device)
@@ -101,15 +162,24 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
     let mut done = 0u64;
     for id in ids {
         bar.set_message(format!("building {id}"));
-        let model = default_model(id, &device, args.seed).with_context(|| format!("building the {id} demo model"))?;
-        let header = format!("{} ({id}, tiny: {})", id.title(), model.label());
-        let notes = model.notes().to_vec();
         let base = done;
-        let runs = run_modes(model, &modes, &opts, &mut |mode, r| {
+        let mut tick = |mode: Mode, r: usize| {
             let offset = if mode == Mode::Native { 0 } else { args.replans as u64 };
             bar.set_position(base + offset + r as u64);
             bar.set_message(format!("{id} {} replan {r}/{}", mode.key(), args.replans));
-        })?;
+        };
+        let trained = if id == ModelId::Cosmos { trained_cosmos(&args, &device, &mut tick)? } else { None };
+        let (header, notes, runs) = match trained {
+            Some(t) => t,
+            None => {
+                let model =
+                    default_model(id, &device, args.seed).with_context(|| format!("building the {id} demo model"))?;
+                let header = format!("{} ({id}, tiny: {})", id.title(), model.label());
+                let mut notes = model.notes().to_vec();
+                notes.insert(0, "seeded random weights, synthetic closed loop".to_string());
+                (header, notes, run_modes(model, &modes, &opts, &mut tick)?)
+            }
+        };
         done += (modes.len() * args.replans) as u64;
         bar.suspend(|| {
             println!();

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod clock;
 pub mod demo;
+pub mod eval;
 pub mod inspect;
 pub mod plot;
 pub mod report;
@@ -47,6 +48,15 @@ pub enum Command {
         gpu_ms_p95, o2a_ms, o2a_ms_p50, o2a_ms_p95, r_rr, skip_fraction, r_or, coverage, layer_evals_per_replan, action_rmse_vs_native, \
         success_rate}}} (undefined ratios are null; success_rate is null: the synthetic loop has no task).")]
     Bench(bench::BenchArgs),
+    /// Closed-loop episodes of the tiny trained Cosmos-architecture model (models/tiny) on the
+    /// moving-target reacher through the stateful runtime, per mode: success rate, the profile
+    /// §6 metrics and the action RMSE against native.
+    #[command(after_help = "Examples:\n  \
+        wamachine eval --episodes 200 --mode stateful --json eval.json\n  \
+        wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n\
+        JSON: the bench shape {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{...}} with success_rate in \
+        every mode, plus split, first_episode, episodes, seed (and baselines with --baselines).")]
+    Eval(eval::EvalArgs),
     /// List a checkpoint's keys, shapes, dtypes and parameter count, and tell which model it
     /// is (closest architecture by key set, with its missing and unexpected keys).
     #[command(after_help = "Exit status 0 iff the file holds exactly one architecture's key set.\n\
@@ -91,6 +101,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Eval(args) => eval::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Verify(args) => verify::run(args),
     }

@@ -36,6 +36,8 @@ pub struct EvalOptions {
     /// the action RMSE (untimed; delays the prefix worker, so leave it off for timing).
     pub compare_native: bool,
     pub execution: Execution,
+    /// Stop every episode after this many replans (`usize::MAX`: run each to its end).
+    pub max_replans: usize,
 }
 
 impl Default for EvalOptions {
@@ -48,6 +50,7 @@ impl Default for EvalOptions {
             modes: vec![Mode::Native, Mode::Stateful],
             compare_native: true,
             execution: Execution::Synchronous,
+            max_replans: usize::MAX,
         }
     }
 }
@@ -121,6 +124,9 @@ pub struct ModeResult {
     #[serde(skip)]
     pub gates: GateSamples,
     pub outcomes: Vec<EpisodeOutcome>,
+    /// The runtime's per-episode reports (replan records, traces).
+    #[serde(skip)]
+    pub episodes: Vec<EpisodeReport>,
     pub seconds: f64,
 }
 
@@ -181,7 +187,7 @@ pub fn evaluate_mode(
             execution: opts.execution,
             forecast: Forecast::Model,
             compare_native: opts.compare_native && mode != Mode::Native,
-            max_replans: usize::MAX,
+            max_replans: opts.max_replans,
         };
         let (_, report) = run_episode(engine, &mut source, config)?;
         reports.push(report);
@@ -195,6 +201,7 @@ pub fn evaluate_mode(
         details: ModeDetails::aggregate(&reports),
         gates: GateSamples::collect(&reports),
         outcomes: source.outcomes().to_vec(),
+        episodes: reports,
         seconds: started.elapsed().as_secs_f64(),
     })
 }

@@ -65,15 +65,16 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The recipe of the shipped checkpoint.
+    /// The recipe of the shipped checkpoint (`models/tiny/README.md`): sized to train in about
+    /// 35 minutes on 2 shared CPU cores (≈ 1.4 s per step at batch 16 there).
     pub fn shipped() -> Self {
         Self {
             episodes: 3000,
-            steps: 6000,
-            batch: 32,
+            steps: 1500,
+            batch: 16,
             lr: 1e-3,
             min_lr: 5e-5,
-            warmup: 200,
+            warmup: 100,
             weight_decay: 0.01,
             grad_clip: 1.0,
             log_sigma_mean: 16f64.ln(),
@@ -81,7 +82,7 @@ impl TrainConfig {
             sigma_lo: 3.0,
             sigma_hi: 100.0,
             seed: 0,
-            log_every: 100,
+            log_every: 50,
             ema_decay: 0.999,
             max_seconds: None,
             init: None,

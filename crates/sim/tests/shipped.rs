@@ -1,0 +1,71 @@
+//! The shipped checkpoint (`models/tiny`) cannot silently rot: it is what the documented
+//! recipe produces (config and recipe match the code's defaults), its sampled action chunks
+//! still imitate the expert on held-out observations, and it still solves held-out episodes.
+
+use candle_core::Device;
+use wamachine_sim::tiny::policy::ModelFile;
+use wamachine_sim::tiny::{TinyPolicy, TinySpec, TrainConfig, TrainReport};
+use wamachine_sim::{demonstrate, evaluate, DemoConfig, EpisodeSpec, Expert, Split, TaskConfig};
+
+const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny");
+
+/// Held-out episodes of the closed-loop check (fixed seeds; goals cycle red, green, blue).
+const EPISODES: u64 = 12;
+/// Lowest native successes accepted on them (README "Tests": 2/12 measured at release).
+const MIN_SUCCESSES: usize = 1;
+/// Held-out episodes whose expert chunks the imitation check compares with.
+const IMITATION_EPISODES: u64 = 6;
+/// Highest accepted mean squared error of the sampled chunk against the expert's (README
+/// "Tests": 0.194 measured at release; always predicting zero scores 0.326).
+const MAX_ACTION_MSE: f64 = 0.25;
+
+#[test]
+fn shipped_checkpoint_is_the_documented_recipe() {
+    let file = ModelFile::read(DIR.as_ref()).unwrap();
+    assert_eq!(file.task, TaskConfig::reacher(), "config.json task = TaskConfig::reacher()");
+    assert_eq!(file.tiny, TinySpec::shipped(), "config.json size = TinySpec::shipped()");
+    assert_eq!(file.stats.mean.len(), file.tiny.latent_channels());
+    let text = std::fs::read_to_string(format!("{DIR}/train.json")).unwrap();
+    let report: TrainReport = serde_json::from_str(&text).unwrap();
+    // The shipped run carried a wall-clock safety stop (`max_seconds`) that did not trigger.
+    let recipe = TrainConfig { max_seconds: None, ..report.train.clone() };
+    assert_eq!(recipe, TrainConfig::shipped(), "train.json recipe = TrainConfig::shipped()");
+    assert_eq!(report.steps_done, report.train.steps, "the run was not cut short");
+    assert_eq!(report.stats, file.stats);
+    let (first, last) = (&report.curve[0], report.curve.last().unwrap());
+    assert!(last.loss < 0.5 * first.loss, "the loss fell: {} -> {}", first.loss, last.loss);
+}
+
+#[test]
+fn shipped_checkpoint_imitates_the_expert_on_held_out_observations() {
+    let (policy, file) = TinyPolicy::load(DIR.as_ref(), &Device::Cpu).unwrap();
+    let (mut se, mut s0, mut n) = (0f64, 0f64, 0usize);
+    for (k, spec) in EpisodeSpec::range(Split::Heldout, 500, IMITATION_EPISODES).into_iter().enumerate() {
+        let (samples, _) = demonstrate(&file.task, &DemoConfig::default(), spec, &mut Expert::default()).unwrap();
+        for (r, sample) in samples.iter().enumerate() {
+            let eps = policy.noise(spec.seed, r as u64).unwrap();
+            let got = policy.codec().actions(&policy.sample(&sample.observation, &eps).unwrap()).unwrap();
+            for (a, b) in got.iter().zip(&sample.actions) {
+                for i in 0..2 {
+                    se += (a[i] as f64 - b[i] as f64).powi(2);
+                    s0 += (b[i] as f64).powi(2);
+                    n += 1;
+                }
+            }
+        }
+        assert!(n > 0, "episode {k} has samples");
+    }
+    let (mse, zero) = (se / n as f64, s0 / n as f64);
+    println!("action MSE against the expert: {mse:.4} (zero prediction {zero:.4}, {n} values)");
+    assert!(mse <= MAX_ACTION_MSE, "action MSE {mse} > {MAX_ACTION_MSE}");
+    assert!(mse < 0.75 * zero, "the model beats predicting zero: {mse} vs {zero}");
+}
+
+#[test]
+fn shipped_checkpoint_solves_held_out_episodes() {
+    let specs = EpisodeSpec::range(Split::Heldout, 0, EPISODES);
+    let (policy, file) = TinyPolicy::load(DIR.as_ref(), &Device::Cpu).unwrap();
+    let native = evaluate(&file.task, &specs, &mut { policy }).unwrap();
+    println!("native {}/{EPISODES}", native.successes);
+    assert!(native.successes >= MIN_SUCCESSES, "native {}/{EPISODES} < {MIN_SUCCESSES}", native.successes);
+}

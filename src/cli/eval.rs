@@ -1,0 +1,239 @@
+//! `wamachine eval`: closed-loop episodes of the tiny *trained* Cosmos-architecture model
+//! (`models/tiny/`, crates/sim) on the moving-target reacher, through the stateful runtime's
+//! episode driver, per mode (native, stateful, ablations) on the same episode seeds and noise:
+//! success rate, the profile §6 metrics and the stateful-vs-native action RMSE.
+//!
+//! The JSON is the bench report shape (CONVENTIONS "Names") with `success_rate` in every mode,
+//! plus `split`, `first_episode`, `episodes` and `seed` beside it; `--baselines` adds the
+//! model's open-loop replay and the random policy on the same seeds under `baselines`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{anyhow, Context, Result};
+use clap::ValueEnum;
+use serde_json::{json, Map, Value};
+use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult};
+use wamachine_sim::tiny::{TinyModel, TinyPolicy};
+use wamachine_sim::{EpisodeSpec, OpenLoop, RandomPolicy, Split};
+use wamachine_stateful::{Mode, Profile};
+
+use super::bench::{progress_bar, ModeArg};
+use super::report;
+use super::run::ModeRun;
+
+/// Episode split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SplitArg {
+    /// The training seeds (the demonstrations are episodes `0..3000` of it): for tuning.
+    Train,
+    /// Seeds never seen in training: for reporting.
+    Heldout,
+}
+
+impl SplitArg {
+    fn split(&self) -> Split {
+        match self {
+            SplitArg::Train => Split::Train,
+            SplitArg::Heldout => Split::Heldout,
+        }
+    }
+
+    fn as_str(&self) -> &'static str {
+        match self {
+            SplitArg::Train => "train",
+            SplitArg::Heldout => "heldout",
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Closed-loop episodes per mode (the same seeds in every mode).
+    #[arg(long, default_value_t = 200)]
+    pub episodes: u64,
+    /// Modes to run (native is the baseline of every comparison and always runs first).
+    #[arg(long, value_enum, default_value = "stateful")]
+    pub mode: ModeArg,
+    /// Episode seeds: `heldout` (reporting) or `train` (profile tuning).
+    #[arg(long, value_enum, default_value = "heldout")]
+    pub split: SplitArg,
+    /// First episode index of the split.
+    #[arg(long, default_value_t = 0)]
+    pub first: u64,
+    /// The model folder (`config.json`, `weights.safetensors`, `tiny.toml`); default: the
+    /// shipped `models/tiny`.
+    #[arg(long, value_name = "DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// Profile file instead of `<model-dir>/tiny.toml`.
+    #[arg(long, value_name = "FILE")]
+    pub profile: Option<PathBuf>,
+    /// Profile override `key=value` (repeatable), e.g. `--set rr.gamma_cos=0.99`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Also run the model's open-loop replay (its first chunks, never looking again) and the
+    /// random policy on the same episodes.
+    #[arg(long)]
+    pub baselines: bool,
+    /// `cpu`, `cuda` or `cuda:N` (CUDA needs a `--features cuda` build).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Base seed of the per-(episode, replan) noise.
+    #[arg(long, default_value_t = 195)]
+    pub seed: u64,
+    /// Skip the untimed native reference replans (then action_rmse_vs_native is null).
+    #[arg(long)]
+    pub no_compare: bool,
+    /// Write the JSON report here (`-`: stdout).
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+}
+
+/// The shipped model folder: `models/tiny` under the working directory, else the one of
+/// this source tree.
+pub fn default_model_dir() -> PathBuf {
+    let local = PathBuf::from("models/tiny");
+    if local.join("weights.safetensors").is_file() {
+        return local;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/tiny")
+}
+
+/// The eval of one mode as the CLI's [`ModeRun`] (for the shared tables).
+pub fn mode_run(r: &ModeResult) -> ModeRun {
+    let mode = Mode::ALL.into_iter().find(|m| m.key() == r.mode).expect("a runtime mode key");
+    ModeRun { mode, episodes: r.episodes.clone(), seconds: r.seconds }
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("-".into(), |x| format!("{:.1}%", 100.0 * x))
+}
+
+pub fn run(args: EvalArgs) -> Result<ExitCode> {
+    let device = wamachine_core::device::parse(&args.device).context("--device")?;
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let dir = args.model_dir.clone().unwrap_or_else(default_model_dir);
+    let model = TinyModel::load(&dir, &device)
+        .map_err(|e| anyhow!("{e}"))
+        .with_context(|| format!("loading the tiny model from {}", dir.display()))?;
+    let profile_path = args.profile.clone().unwrap_or_else(|| dir.join("tiny.toml"));
+    let mut profile =
+        Profile::from_file(&profile_path).with_context(|| format!("profile {}", profile_path.display()))?;
+    for set in &args.sets {
+        profile.apply_override(set).with_context(|| format!("profile override `{set}`"))?;
+    }
+    let file = model.file().clone();
+    let label = file.tiny.size_label();
+    println!(
+        "wamachine eval: the trained tiny Cosmos-architecture model ({label}, {}) on the moving-target reacher",
+        dir.display()
+    );
+    println!(
+        "  {} {} episodes ({}..{}), noise seed {}; device {} ({}); DiT time = {}",
+        args.episodes,
+        args.split.as_str(),
+        args.first,
+        args.first + args.episodes,
+        args.seed,
+        report::device_name(&device),
+        report::card(&device),
+        super::clock::describe(&device)
+    );
+    if !args.sets.is_empty() {
+        println!("  overrides: {}", args.sets.join(", "));
+    }
+    let modes = args.mode.modes();
+    let opts = EvalOptions {
+        split: args.split.split(),
+        first: args.first,
+        episodes: args.episodes,
+        seed: args.seed,
+        modes: modes.clone(),
+        compare_native: !args.no_compare,
+        ..EvalOptions::default()
+    };
+    let bar = progress_bar(args.episodes * modes.len() as u64);
+    let mut results = Vec::new();
+    for (k, &mode) in modes.iter().enumerate() {
+        let mut done = 0u64;
+        bar.set_message(mode.key().to_string());
+        let r = evaluate_mode(&model, &profile, mode, &opts, &device, |_| {
+            done += 1;
+            bar.set_position(k as u64 * args.episodes + done);
+        })
+        .with_context(|| format!("mode {}", mode.key()))?;
+        results.push(r);
+    }
+    bar.finish_and_clear();
+
+    let runs: Vec<ModeRun> = results.iter().map(mode_run).collect();
+    println!();
+    print!("{}", report::bench_table(&runs));
+    println!();
+    let native = results.iter().find(|r| r.mode == "native").map(|r| r.report.clone());
+    for (r, run) in results.iter().zip(&runs) {
+        let m = &r.report;
+        let retention = match (&native, m.success_rate) {
+            (Some(n), Some(s)) if r.mode != "native" => {
+                n.success_rate.filter(|&x| x > 0.0).map_or("-".into(), |x| format!("{:.1}% of native", 100.0 * s / x))
+            }
+            _ => "-".into(),
+        };
+        let layer_x = native
+            .as_ref()
+            .filter(|_| m.layer_evals_per_replan > 0.0)
+            .map_or("-".into(), |n| format!("{:.2}x", n.layer_evals_per_replan / m.layer_evals_per_replan));
+        println!(
+            "  {:<8} success {:>6} ({retention}); DiT layer evals/replan {:.1} ({layer_x}); paths: {} ({:.1} s)",
+            r.mode,
+            pct(m.success_rate),
+            m.layer_evals_per_replan,
+            report::paths_line(run),
+            r.seconds
+        );
+    }
+
+    let mut baselines = Map::new();
+    if args.baselines {
+        let specs = EpisodeSpec::range(opts.split, opts.first, opts.episodes);
+        let (policy, _) = TinyPolicy::load(&dir, &device).map_err(|e| anyhow!("{e}"))?;
+        let open = wamachine_sim::evaluate(&file.task, &specs, &mut OpenLoop::new(policy))?;
+        let random = wamachine_sim::evaluate(&file.task, &specs, &mut RandomPolicy::default())?;
+        for e in [&open, &random] {
+            println!(
+                "  baseline {:<26} success {:>6} ({}/{})",
+                e.policy,
+                pct(Some(e.success_rate)),
+                e.successes,
+                e.episodes
+            );
+            baselines.insert(
+                if e.policy.starts_with("open") { "open_loop" } else { "random" }.into(),
+                json!({ "policy": e.policy, "success_rate": e.success_rate, "episodes": e.episodes }),
+            );
+        }
+    }
+
+    let mut out = report::bench_json("cosmos", "tiny-trained", &device, "f32", &runs);
+    let obj = out.as_object_mut().expect("an object");
+    obj.insert("split".into(), json!(args.split.as_str()));
+    obj.insert("first_episode".into(), json!(args.first));
+    obj.insert("episodes".into(), json!(args.episodes));
+    obj.insert("seed".into(), json!(args.seed));
+    obj.insert("weights".into(), json!(dir.display().to_string()));
+    if !baselines.is_empty() {
+        obj.insert("baselines".into(), Value::Object(baselines));
+    }
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&out).expect("plain JSON");
+        if path.as_os_str() == "-" {
+            println!("{text}");
+        } else {
+            std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+            println!("  JSON: {}", path.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
