@@ -237,6 +237,34 @@ impl Report {
         )
     }
 
+    /// The checked row with the largest L2-relative error among the rows whose name `pick`
+    /// accepts, as (name, rel_l2, max_abs).
+    pub fn worst_where(&self, pick: impl Fn(&str) -> bool) -> Option<(&str, f64, f64)> {
+        self.rows
+            .iter()
+            .filter(|(n, _)| pick(n))
+            .filter_map(|(n, r)| r.rel_l2.map(|e| (n.as_str(), e, r.max_abs.unwrap_or(0.0))))
+            .fold(None, |acc, row| match acc {
+                Some(w) if w.1 >= row.1 => Some(w),
+                _ => Some(row),
+            })
+    }
+
+    /// The worst checked row of every group, a group being a row name up to its first numeric
+    /// segment (`video.h.3` → `video.h`), as group → (name, rel_l2).
+    pub fn worst_by_group(&self) -> BTreeMap<String, (&str, f64)> {
+        let mut worst: BTreeMap<String, (&str, f64)> = BTreeMap::new();
+        for (name, row) in &self.rows {
+            let Some(e) = row.rel_l2 else { continue };
+            let group = name.split('.').take_while(|p| p.parse::<usize>().is_err()).collect::<Vec<_>>().join(".");
+            let slot = worst.entry(group).or_insert((name.as_str(), e));
+            if e > slot.1 {
+                *slot = (name.as_str(), e);
+            }
+        }
+        worst
+    }
+
     /// Exit status of `verify`: nothing failed, and with `strict` nothing unsupported.
     pub fn success(&self, strict: bool) -> bool {
         self.count(Status::Failed) == 0 && (!strict || self.count(Status::NotSupported) == 0)
@@ -293,5 +321,19 @@ mod tests {
         assert_eq!(compare(&nan, &b).unwrap().1, f64::INFINITY);
         let t = Tolerances { single: 2e-5 };
         assert_eq!(t.for_kind(Kind::Trajectory), 2e-4);
+    }
+
+    #[test]
+    fn worst_rows_by_pattern_and_by_group() {
+        let row = |rel: Option<f64>| Row { status: Status::Passed, max_abs: rel, rel_l2: rel, tol: None, note: None };
+        let rows = [("video.h.0", Some(1e-7)), ("video.h.1", Some(3e-7)), ("video.x", Some(2e-7)), ("in.noise", None)]
+            .into_iter()
+            .map(|(n, e)| (n.to_string(), row(e)))
+            .collect();
+        let report = Report { rows, tolerances: Tolerances::default() };
+        assert_eq!(report.worst_where(|n| n.starts_with("video.")), Some(("video.h.1", 3e-7, 3e-7)));
+        assert_eq!(report.worst_where(|n| n.starts_with("in.")), None);
+        let groups: Vec<_> = report.worst_by_group().into_iter().collect();
+        assert_eq!(groups, [("video.h".to_string(), ("video.h.1", 3e-7)), ("video.x".to_string(), ("video.x", 2e-7))]);
     }
 }

@@ -32,12 +32,8 @@ fn verify_passes_every_row() {
     wamachine_cosmos::verify(&golden, &mut report).unwrap();
     println!("{report}");
     for group in ["dit.", "h.", "den.", "smp.", "inject.", "readout."] {
-        let worst = report
-            .rows()
-            .filter(|(n, _)| n.starts_with(group))
-            .filter_map(|(n, r)| r.rel_l2.map(|e| (e, n, r.max_abs.unwrap_or(0.0))))
-            .fold((0.0, "", 0.0), |a, b| if b.0 >= a.0 { b } else { a });
-        println!("worst {group}* rel_l2 {:.3e} ({}, max_abs {:.3e})", worst.0, worst.1, worst.2);
+        let (name, e, m) = report.worst_where(|n| n.starts_with(group)).unwrap();
+        println!("worst {group}* rel_l2 {e:.3e} ({name}, max_abs {m:.3e})");
     }
     assert_eq!(report.count(Status::Failed), 0, "{report}");
     let inputs: Vec<&str> = report.rows().filter(|(_, r)| r.status == Status::Input).map(|(n, _)| n).collect();

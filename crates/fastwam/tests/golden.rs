@@ -23,18 +23,8 @@ fn every_computed_row_passes() {
     let mut report = Report::new(&golden, Tolerances::default());
     wamachine_fastwam::verify(&golden, &mut report).unwrap();
     println!("{report}");
-    let mut groups: std::collections::BTreeMap<String, (f64, String)> = Default::default();
-    for (name, row) in report.rows() {
-        if let Some(e) = row.rel_l2 {
-            let group = name.split('.').take(2).collect::<Vec<_>>().join(".");
-            let slot = groups.entry(group).or_insert((0.0, String::new()));
-            if e >= slot.0 {
-                *slot = (e, name.to_string());
-            }
-        }
-    }
-    for (group, (e, name)) in &groups {
-        println!("worst {group:<16} {e:.3e} ({name})");
+    for (group, (name, e)) in report.worst_by_group() {
+        println!("worst {group:<24} {e:.3e} ({name})");
     }
     let failed: Vec<_> = report
         .rows()

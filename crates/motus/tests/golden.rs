@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::collections::BTreeMap;
-
 use wamachine_core::golden::{Report, Status, Tolerances};
 
 #[test]
@@ -15,17 +13,7 @@ fn verify_passes_every_supported_row() {
     assert_eq!(report.count(Status::Failed), 0, "failed rows:\n{report}");
 
     // worst L2-relative error per row group (name up to the first index)
-    let mut worst: BTreeMap<String, (f64, String)> = BTreeMap::new();
-    for (name, row) in report.rows() {
-        if let Some(e) = row.rel_l2 {
-            let group = name.split('.').take_while(|p| p.parse::<usize>().is_err()).collect::<Vec<_>>().join(".");
-            let slot = worst.entry(group).or_insert((0.0, String::new()));
-            if e >= slot.0 {
-                *slot = (e, name.to_string());
-            }
-        }
-    }
-    for (group, (e, name)) in &worst {
+    for (group, (name, e)) in report.worst_by_group() {
         println!("worst {group:<24} {e:.3e} ({name})");
     }
 

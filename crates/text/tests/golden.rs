@@ -15,14 +15,6 @@ fn golden() -> Golden {
     Golden::open_with(dir(), "wan_io.safetensors").unwrap()
 }
 
-fn worst(report: &Report, group: &str) -> (f64, String, f64) {
-    report
-        .rows()
-        .filter(|(n, _)| n.contains(group))
-        .filter_map(|(n, r)| r.rel_l2.map(|e| (e, n.to_string(), r.max_abs.unwrap_or(0.0))))
-        .fold((-1.0, String::new(), 0.0), |a, b| if b.0 > a.0 { b } else { a })
-}
-
 #[test]
 fn verify_passes_every_row() {
     let golden = golden();
@@ -33,7 +25,7 @@ fn verify_passes_every_row() {
     for group in
         ["embeddings", "relative_position_bucket", "position_bias", "attn_residual", ".output", "last_hidden_state"]
     {
-        let (e, n, m) = worst(&report, group);
+        let (n, e, m) = report.worst_where(|name| name.contains(group)).unwrap();
         println!("umt5 worst {group} rel_l2 {e:.3e} ({n}, max_abs {m:.3e})");
     }
     assert_eq!(report.count(Status::Failed), 0, "{report}");

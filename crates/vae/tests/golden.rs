@@ -14,14 +14,6 @@ fn dir(name: &str) -> String {
 /// The pure inputs: nothing to compute.
 const INPUTS: [&str; 4] = ["f1.dec.z", "f1.x", "fm.dec.z", "fm.x"];
 
-fn worst(report: &Report, group: &str) -> (f64, String, f64) {
-    report
-        .rows()
-        .filter(|(n, _)| n.contains(group))
-        .filter_map(|(n, r)| r.rel_l2.map(|e| (e, n.to_string(), r.max_abs.unwrap_or(0.0))))
-        .fold((0.0, String::new(), 0.0), |a, b| if b.0 > a.0 { b } else { a })
-}
-
 fn check_folder(name: &str) {
     let golden = Golden::open(dir(name)).unwrap();
     let mut report = Report::new(&golden, Tolerances::default());
@@ -30,7 +22,8 @@ fn check_folder(name: &str) {
     println!("{name}: verify took {:.2} s\n{report}", start.elapsed().as_secs_f64());
     for group in ["enc.", "z", "dec.", "dec.out"] {
         for case in ["f1.", "fm."] {
-            let (e, n, m) = worst(&report, &format!("{case}{group}"));
+            let pattern = format!("{case}{group}");
+            let (n, e, m) = report.worst_where(|name| name.contains(&pattern)).unwrap();
             println!("{name} worst {case}{group}* rel_l2 {e:.3e} ({n}, max_abs {m:.3e})");
         }
     }
