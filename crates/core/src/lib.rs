@@ -5,7 +5,8 @@
 //! - [`split`], [`hidden`], [`dit`]: the layer-split contract (`embed`, `blocks(h, a..b)`,
 //!   `output`) and the per-stream hidden state Residual Rescaling works on.
 //! - [`nn`]: norms, activations, AdaLN modulation, timestep sinusoid, RoPE, attention, patchify.
-//! - [`golden`]: comparison of computed tensors with the official-code golden vectors.
+//! - [`golden`]: comparison of computed tensors with the official-code golden vectors;
+//!   [`json`]: typed config reads whose errors name the field.
 //! - [`device`]: `cpu` / `cuda[:N]` device selection; [`profile`]: op-level GPU time breakdown;
 //!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture.
 pub mod checkpoint;
@@ -15,6 +16,7 @@ pub mod device;
 pub mod dit;
 pub mod golden;
 pub mod hidden;
+pub mod json;
 pub mod nn;
 pub mod profile;
 pub mod split;

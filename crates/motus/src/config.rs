@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use wamachine_core::json::{Json, JsonError};
 
 use crate::vlm::{VlmConfig, VlmTextConfig, VlmVisionConfig};
 
@@ -13,8 +14,8 @@ pub enum ConfigError {
     #[error("invalid config: `{field}` = {value}, expected {expected}")]
     Invalid { field: String, value: String, expected: String },
     /// A golden `config.json` lacks a field or holds one of the wrong type.
-    #[error("config.json: `{path}`: {reason}")]
-    Json { path: String, reason: String },
+    #[error("config.json: {0}")]
+    Json(#[from] JsonError),
     /// A model file (`models/motus.toml`) cannot be parsed.
     #[error("model file: {0}")]
     Toml(String),
@@ -227,28 +228,28 @@ impl Config {
     /// `wan_config_json`, `ActionExpertConfig`, `UndExpertConfig`, `qwen3vl_config_json`), for
     /// any size of the architecture, and validates it.
     pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
-        let wan = Json::at(json, "wan_config_json")?;
+        let wan = Json::root(json).field("wan_config_json")?;
         let defaults = json.get("wan_defaults_not_in_config_json");
         let patch_size = match defaults.and_then(|d| d.get("patch_size")) {
             Some(p) => {
-                let j = Json { value: p, path: "wan_defaults_not_in_config_json.patch_size".into() };
+                let j = Json::at(p, "wan_defaults_not_in_config_json.patch_size");
                 let dims = j.usize_list()?;
-                <[usize; 3]>::try_from(dims.as_slice()).map_err(|_| j.error("expected 3 numbers"))?
+                <[usize; 3]>::try_from(dims.as_slice()).map_err(|_| j.invalid("3 numbers"))?
             }
             None => [1, 2, 2], // Wan's default
         };
         if let Some(d) = defaults {
-            let d = Json { value: d, path: "wan_defaults_not_in_config_json".into() };
+            let d = Json::at(d, "wan_defaults_not_in_config_json");
             for flag in ["qk_norm", "cross_attn_norm"] {
-                if d.value.get(flag).is_some() && !d.field(flag)?.bool()? {
-                    return Err(d.field(flag)?.error("Motus uses true"));
+                if d.value().get(flag).is_some() && !d.field(flag)?.bool()? {
+                    return Err(d.field(flag)?.invalid("true (Motus's value)").into());
                 }
             }
-            if d.value.get("window_size").is_some() {
+            if d.value().get("window_size").is_some() {
                 let w = d.field("window_size")?;
-                let values = w.value.as_array().map(|a| a.iter().filter_map(Value::as_i64).collect::<Vec<_>>());
+                let values = w.value().as_array().map(|a| a.iter().filter_map(Value::as_i64).collect::<Vec<_>>());
                 if values.as_deref() != Some(&[-1, -1]) {
-                    return Err(w.error("only global attention [-1, -1] is supported"));
+                    return Err(w.invalid("[-1, -1] (only global attention is supported)").into());
                 }
             }
         }
@@ -265,14 +266,14 @@ impl Config {
             text_len: wan.field("text_len")?.usize()?,
             eps: wan.field("eps")?.f64()?,
         };
-        let act = Json::at(json, "ActionExpertConfig")?;
-        if act.value.get("causal").is_some() && act.field("causal")?.bool()? {
-            return Err(act.field("causal")?.error("Motus's action expert is not causal"));
+        let act = Json::root(json).field("ActionExpertConfig")?;
+        if act.value().get("causal").is_some() && act.field("causal")?.bool()? {
+            return Err(act.field("causal")?.invalid("false (Motus's action expert is not causal)").into());
         }
         let chunk = act.field("chunk_size")?;
         let chunk_size = chunk.usize()?;
         if chunk_size < 2 {
-            return Err(chunk.error("expected the state token plus at least one action"));
+            return Err(chunk.invalid("the state token plus at least one action").into());
         }
         let action = ActionConfig {
             dim: act.field("dim")?.usize()?,
@@ -282,20 +283,20 @@ impl Config {
             action_dim: act.field("action_dim")?.usize()?,
             num_actions: chunk_size - 1,
             num_registers: act.field("num_registers")?.usize()?,
-            freq_dim: if act.value.get("freq_dim").is_some() { act.field("freq_dim")?.usize()? } else { 256 },
+            freq_dim: if act.value().get("freq_dim").is_some() { act.field("freq_dim")?.usize()? } else { 256 },
             eps: act.field("eps")?.f64()?,
         };
-        if act.value.get("video_feature_dim").is_some() {
+        if act.value().get("video_feature_dim").is_some() {
             let f = act.field("video_feature_dim")?;
             if f.usize()? != video.dim {
-                return Err(f.error(&format!("expected the video width {}", video.dim)));
+                return Err(f.invalid(&format!("the video width {}", video.dim)).into());
             }
         }
-        let und_json = Json::at(json, "UndExpertConfig")?;
-        if und_json.value.get("vlm_projector_type").is_some() {
+        let und_json = Json::root(json).field("UndExpertConfig")?;
+        if und_json.value().get("vlm_projector_type").is_some() {
             let p = und_json.field("vlm_projector_type")?;
-            if p.value.as_str() != Some("mlp3x_silu") {
-                return Err(p.error("only \"mlp3x_silu\" is supported"));
+            if p.value().as_str() != Some("mlp3x_silu") {
+                return Err(p.invalid("\"mlp3x_silu\"").into());
             }
         }
         let und = UndConfig {
@@ -305,7 +306,7 @@ impl Config {
             vlm_dim: und_json.field("vlm_input_dim")?.usize()?,
             eps: und_json.field("eps")?.f64()?,
         };
-        let vlm = vlm_from_json(&Json::at(json, "qwen3vl_config_json")?)?;
+        let vlm = vlm_from_json(&Json::root(json).field("qwen3vl_config_json")?)?;
         let cfg = Self { video, action, und, vlm };
         cfg.validate()?;
         Ok(cfg)
@@ -315,7 +316,7 @@ impl Config {
 fn vlm_from_json(q: &Json) -> Result<VlmConfig, ConfigError> {
     let t = q.field("text_config")?;
     let v = q.field("vision_config")?;
-    let tie = if t.value.get("tie_word_embeddings").is_some() {
+    let tie = if t.value().get("tie_word_embeddings").is_some() {
         t.field("tie_word_embeddings")?.bool()?
     } else {
         q.field("tie_word_embeddings")?.bool()?
@@ -345,49 +346,6 @@ fn vlm_from_json(q: &Json) -> Result<VlmConfig, ConfigError> {
             deepstack_visual_indexes: v.field("deepstack_visual_indexes")?.usize_list()?,
         },
     })
-}
-
-/// A JSON value with its path, for errors that name the field.
-struct Json<'a> {
-    value: &'a Value,
-    path: String,
-}
-
-impl<'a> Json<'a> {
-    fn at(root: &'a Value, key: &str) -> Result<Self, ConfigError> {
-        Json { value: root, path: String::new() }.field(key)
-    }
-
-    fn field(&self, key: &str) -> Result<Json<'a>, ConfigError> {
-        let path = if self.path.is_empty() { key.to_string() } else { format!("{}.{key}", self.path) };
-        match self.value.get(key) {
-            Some(value) => Ok(Json { value, path }),
-            None => Err(ConfigError::Json { path, reason: "missing".into() }),
-        }
-    }
-
-    fn error(&self, reason: &str) -> ConfigError {
-        ConfigError::Json { path: self.path.clone(), reason: format!("{reason} (found {})", self.value) }
-    }
-
-    fn usize(&self) -> Result<usize, ConfigError> {
-        self.value.as_u64().map(|v| v as usize).ok_or_else(|| self.error("expected a non-negative integer"))
-    }
-
-    fn f64(&self) -> Result<f64, ConfigError> {
-        self.value.as_f64().ok_or_else(|| self.error("expected a number"))
-    }
-
-    fn bool(&self) -> Result<bool, ConfigError> {
-        self.value.as_bool().ok_or_else(|| self.error("expected true or false"))
-    }
-
-    fn usize_list(&self) -> Result<Vec<usize>, ConfigError> {
-        let list = self.value.as_array().ok_or_else(|| self.error("expected a list of integers"))?;
-        list.iter()
-            .map(|v| v.as_u64().map(|v| v as usize).ok_or_else(|| self.error("expected a list of integers")))
-            .collect()
-    }
 }
 
 #[cfg(test)]
@@ -446,9 +404,9 @@ mod tests {
         let mut json: Value = serde_json::from_str(&text).unwrap();
         json["ActionExpertConfig"]["num_registers"] = Value::from("four");
         let err = Config::from_golden_json(&json).unwrap_err();
-        assert!(matches!(&err, ConfigError::Json { path, .. } if path == "ActionExpertConfig.num_registers"), "{err}");
+        assert!(matches!(&err, ConfigError::Json(e) if e.path == "ActionExpertConfig.num_registers"), "{err}");
         json["ActionExpertConfig"].as_object_mut().unwrap().remove("num_registers");
         let err = Config::from_golden_json(&json).unwrap_err();
-        assert_eq!(err.to_string(), "config.json: `ActionExpertConfig.num_registers`: missing");
+        assert_eq!(err.to_string(), "config.json: config field `ActionExpertConfig.num_registers`: missing");
     }
 }

@@ -3,13 +3,16 @@
 //! [`Config::qwen3_vl_2b`] and a strict reader [`Config::from_hf_json`].
 
 use serde_json::Value;
+use wamachine_core::json::{Json, JsonError};
 use wamachine_core::nn::Activation;
 
 /// A bad or missing field of a config, named by its JSON path.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("config field `{field}` is missing")]
-    Missing { field: String },
+    /// Missing, or of the wrong JSON type.
+    #[error(transparent)]
+    Json(#[from] JsonError),
+    /// Read, but not a value the architecture allows.
     #[error("config field `{field}` = {value}: expected {expected}")]
     Invalid { field: String, value: String, expected: String },
 }
@@ -173,25 +176,25 @@ impl Config {
     /// `rope_theta`; `rope_type` must be `default`. `mrope_interleaved` is not read: HF's
     /// Qwen3-VL always interleaves. The rotary frequencies are f32 ([`Self::with_inv_freq`]).
     pub fn from_hf_json(json: &Value) -> Result<Self, ConfigError> {
-        let root = Json { value: json, path: String::new() };
+        let root = Json::root(json);
         let t = root.field("text_config")?;
         let v = root.field("vision_config")?;
-        let rope = match t.value.get("rope_parameters") {
+        let rope = match t.value().get("rope_parameters") {
             Some(_) => t.field("rope_parameters")?,
             None => t.field("rope_scaling")?,
         };
         let rope_type = rope.field("rope_type")?;
-        if rope_type.value.as_str() != Some("default") {
-            return Err(rope_type.invalid("\"default\" (no RoPE scaling)"));
+        if rope_type.value().as_str() != Some("default") {
+            return Err(rope_type.invalid("\"default\" (no RoPE scaling)").into());
         }
-        let theta = match rope.value.get("rope_theta") {
+        let theta = match rope.value().get("rope_theta") {
             Some(_) => rope.field("rope_theta")?,
             None => t.field("rope_theta")?,
         };
         let section = rope.field("mrope_section")?;
         let section: [usize; 3] =
             section.usize_list()?.try_into().map_err(|_| section.invalid("three sizes [t, h, w]"))?;
-        let tie = match t.value.get("tie_word_embeddings") {
+        let tie = match t.value().get("tie_word_embeddings") {
             Some(_) => t.field("tie_word_embeddings")?.bool()?,
             None => root.field("tie_word_embeddings")?.bool()?,
         };
@@ -207,7 +210,7 @@ impl Config {
                 rms_norm_eps: t.field("rms_norm_eps")?.f64()?,
                 rope_theta: theta.f64()?,
                 mrope_section: section,
-                hidden_act: t.field("hidden_act")?.activation()?,
+                hidden_act: activation(&t.field("hidden_act")?)?,
                 attention_bias: t.field("attention_bias")?.bool()?,
                 tie_word_embeddings: tie,
                 inv_freq: InvFreq::F32,
@@ -224,7 +227,7 @@ impl Config {
                 out_hidden_size: v.field("out_hidden_size")?.usize()?,
                 num_position_embeddings: v.field("num_position_embeddings")?.usize()?,
                 deepstack_visual_indexes: v.field("deepstack_visual_indexes")?.usize_list()?,
-                hidden_act: v.field("hidden_act")?.activation()?,
+                hidden_act: activation(&v.field("hidden_act")?)?,
                 inv_freq: InvFreq::F32,
             },
             image_token_id: root.field("image_token_id")?.u32()?,
@@ -313,56 +316,13 @@ impl Config {
     }
 }
 
-/// A JSON value with its path, for errors that name the field.
-struct Json<'a> {
-    value: &'a Value,
-    path: String,
-}
-
-impl<'a> Json<'a> {
-    fn field(&self, key: &str) -> Result<Json<'a>, ConfigError> {
-        let path = if self.path.is_empty() { key.to_string() } else { format!("{}.{key}", self.path) };
-        match self.value.get(key) {
-            Some(value) => Ok(Json { value, path }),
-            None => Err(ConfigError::Missing { field: path }),
-        }
-    }
-
-    fn invalid(&self, expected: &str) -> ConfigError {
-        ConfigError::Invalid { field: self.path.clone(), value: self.value.to_string(), expected: expected.into() }
-    }
-
-    fn usize(&self) -> Result<usize, ConfigError> {
-        self.value.as_u64().map(|v| v as usize).ok_or_else(|| self.invalid("a non-negative integer"))
-    }
-
-    fn u32(&self) -> Result<u32, ConfigError> {
-        self.value.as_u64().and_then(|v| u32::try_from(v).ok()).ok_or_else(|| self.invalid("a token id (u32)"))
-    }
-
-    fn f64(&self) -> Result<f64, ConfigError> {
-        self.value.as_f64().ok_or_else(|| self.invalid("a number"))
-    }
-
-    fn bool(&self) -> Result<bool, ConfigError> {
-        self.value.as_bool().ok_or_else(|| self.invalid("true or false"))
-    }
-
-    fn usize_list(&self) -> Result<Vec<usize>, ConfigError> {
-        let list = self.value.as_array().ok_or_else(|| self.invalid("a list of non-negative integers"))?;
-        list.iter()
-            .map(|v| v.as_u64().map(|v| v as usize).ok_or_else(|| self.invalid("a list of non-negative integers")))
-            .collect()
-    }
-
-    /// HF `ACT2FN` names of the activations Qwen3-VL uses.
-    fn activation(&self) -> Result<Activation, ConfigError> {
-        match self.value.as_str() {
-            Some("silu") => Ok(Activation::Silu),
-            Some("gelu_pytorch_tanh") => Ok(Activation::GeluTanh),
-            Some("gelu") => Ok(Activation::GeluErf),
-            _ => Err(self.invalid("\"silu\", \"gelu_pytorch_tanh\" or \"gelu\"")),
-        }
+/// HF `ACT2FN` names of the activations Qwen3-VL uses.
+fn activation(j: &Json) -> Result<Activation, JsonError> {
+    match j.value().as_str() {
+        Some("silu") => Ok(Activation::Silu),
+        Some("gelu_pytorch_tanh") => Ok(Activation::GeluTanh),
+        Some("gelu") => Ok(Activation::GeluErf),
+        _ => Err(j.invalid("\"silu\", \"gelu_pytorch_tanh\" or \"gelu\"")),
     }
 }
 
@@ -399,7 +359,7 @@ mod tests {
             let mut json = golden_json();
             edit(&mut json);
             match Config::from_hf_json(&json).unwrap_err() {
-                ConfigError::Missing { field } | ConfigError::Invalid { field, .. } => field,
+                ConfigError::Json(JsonError { path: field, .. }) | ConfigError::Invalid { field, .. } => field,
             }
         };
         let remove = |path: &'static [&'static str]| {

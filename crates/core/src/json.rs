@@ -1,0 +1,112 @@
+//! Typed reads from JSON configs (golden `config.json`, Hugging Face `config.json`) whose errors
+//! name the field by its dotted path.
+
+use serde_json::Value;
+
+/// A config field that is missing or holds the wrong kind of value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("config field `{path}`: {reason}")]
+pub struct JsonError {
+    /// Dotted path from the document root, e.g. `text_config.hidden_size`.
+    pub path: String,
+    pub reason: String,
+}
+
+/// A JSON value together with its dotted path from the document root.
+#[derive(Clone, Debug)]
+pub struct Json<'a> {
+    value: &'a Value,
+    path: String,
+}
+
+impl<'a> Json<'a> {
+    /// The document root.
+    pub fn root(value: &'a Value) -> Self {
+        Json { value, path: String::new() }
+    }
+
+    /// A value found at `path` by other means (e.g. an optional section).
+    pub fn at(value: &'a Value, path: &str) -> Self {
+        Json { value, path: path.to_string() }
+    }
+
+    /// The raw value.
+    pub fn value(&self) -> &'a Value {
+        self.value
+    }
+
+    /// The dotted path of this value.
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// The child `key`; missing is an error naming its path.
+    pub fn field(&self, key: &str) -> Result<Json<'a>, JsonError> {
+        let path = if self.path.is_empty() { key.to_string() } else { format!("{}.{key}", self.path) };
+        match self.value.get(key) {
+            Some(value) => Ok(Json { value, path }),
+            None => Err(JsonError { path, reason: "missing".into() }),
+        }
+    }
+
+    /// The child `key` if present.
+    pub fn optional(&self, key: &str) -> Option<Json<'a>> {
+        self.field(key).ok()
+    }
+
+    /// An error at this value: `expected …, found <value>`.
+    pub fn invalid(&self, expected: &str) -> JsonError {
+        JsonError { path: self.path.clone(), reason: format!("expected {expected}, found {}", self.value) }
+    }
+
+    pub fn usize(&self) -> Result<usize, JsonError> {
+        self.value.as_u64().and_then(|v| usize::try_from(v).ok()).ok_or_else(|| self.invalid("a non-negative integer"))
+    }
+
+    pub fn u32(&self) -> Result<u32, JsonError> {
+        self.value.as_u64().and_then(|v| u32::try_from(v).ok()).ok_or_else(|| self.invalid("an integer in u32"))
+    }
+
+    pub fn f64(&self) -> Result<f64, JsonError> {
+        self.value.as_f64().ok_or_else(|| self.invalid("a number"))
+    }
+
+    pub fn bool(&self) -> Result<bool, JsonError> {
+        self.value.as_bool().ok_or_else(|| self.invalid("true or false"))
+    }
+
+    pub fn str(&self) -> Result<&'a str, JsonError> {
+        self.value.as_str().ok_or_else(|| self.invalid("a string"))
+    }
+
+    pub fn usize_list(&self) -> Result<Vec<usize>, JsonError> {
+        let expected = "a list of non-negative integers";
+        let list = self.value.as_array().ok_or_else(|| self.invalid(expected))?;
+        list.iter().map(|v| v.as_u64().map(|v| v as usize).ok_or_else(|| self.invalid(expected))).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn reads_and_names_the_bad_field() {
+        let doc = json!({ "text_config": { "hidden_size": 64, "theta": 1e4, "qk_norm": true, "ids": [1, 2] } });
+        let t = Json::root(&doc).field("text_config").unwrap();
+        assert_eq!(t.field("hidden_size").unwrap().usize(), Ok(64));
+        assert_eq!(t.field("theta").unwrap().f64(), Ok(1e4));
+        assert_eq!(t.field("qk_norm").unwrap().bool(), Ok(true));
+        assert_eq!(t.field("ids").unwrap().usize_list(), Ok(vec![1, 2]));
+        let missing = t.field("num_heads").unwrap_err();
+        assert_eq!(missing, JsonError { path: "text_config.num_heads".into(), reason: "missing".into() });
+        let wrong = t.field("theta").unwrap().usize().unwrap_err();
+        assert_eq!(wrong.path, "text_config.theta");
+        assert_eq!(
+            wrong.to_string(),
+            "config field `text_config.theta`: expected a non-negative integer, found 10000.0"
+        );
+        assert!(t.optional("absent").is_none());
+    }
+}
