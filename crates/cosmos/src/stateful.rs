@@ -22,15 +22,12 @@ use candle_core::{DType, Tensor};
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, StepInput, TrackSpec,
-    WamModel,
+    BranchSample, BranchSpec, FieldSpec, Forecaster, ModelError, ModelResult, ModelSpec, Observation, StepInput,
+    TrackSpec, WamModel,
 };
 
 use crate::denoiser::{Denoiser, DenoiserContext, NoisyLatent, PolicyCondition};
 use crate::libero::MinMax;
-
-/// ψ supplied by the caller: the final samples and the current observation → the predicted one.
-pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
 
 /// Cosmos Policy as a [`WamModel`].
 pub struct CosmosPolicy {

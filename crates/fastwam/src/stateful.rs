@@ -23,8 +23,8 @@ use candle_core::{DType, Tensor};
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_solver::{SchedulePrecision, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, StepInput, TrackSpec,
-    WamModel,
+    BranchSample, BranchSpec, FieldSpec, Forecaster, ModelError, ModelResult, ModelSpec, Observation, StepInput,
+    TrackSpec, WamModel,
 };
 
 use crate::action::{ActionCondition, ActionStep};
@@ -32,9 +32,6 @@ use crate::idm;
 use crate::model::{FastWam, StepInput as DitInput};
 use crate::postprocess::{executable_actions, MinMax};
 use crate::video::{VideoCondition, VideoStep};
-
-/// ψ supplied by the caller: the final samples and the current observation → the predicted one.
-pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
 
 /// The condition of one replan: the context `[text ; proprio]`, the video condition, the
 /// observation latent, and — after the prefill — the action condition.

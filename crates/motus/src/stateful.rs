@@ -22,17 +22,14 @@ use candle_core::{DType, Tensor};
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_solver::{FlowConfig, FlowEuler, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
-    TrackSpec, WamModel,
+    BranchSample, BranchSpec, FieldSpec, Forecaster, ModelError, ModelResult, ModelSpec, Observation, ScoreInput,
+    StepInput, TrackSpec, WamModel,
 };
 
 use crate::condition::{Condition, TextContext};
 use crate::model::{Motus, MotusInput, StepContext};
 use crate::sampler::Frame0Reset;
 use crate::vlm::VlmFeatures;
-
-/// ψ supplied by the caller: the final samples and the current observation → the predicted one.
-pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
 
 /// Motus as a [`WamModel`].
 pub struct MotusPolicy {

@@ -86,7 +86,8 @@ pub use metrics::{
     BranchCounters, DitClock, EpisodeReport, ModeDetails, ModeReport, ReplanPath, ReplanRecord, SpanClock, WallClock,
 };
 pub use model::{
-    BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput, TrackSpec, WamModel,
+    BranchSample, BranchSpec, FieldSpec, Forecaster, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,
+    TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
 pub use safety::{Fault, FaultTarget, NonFiniteEvent, NonFiniteSource};

@@ -174,6 +174,10 @@ pub struct ScoreInput {
     pub delta: Option<Tensor>,
 }
 
+/// ψ supplied by the caller instead of the model's own: the final samples and the current
+/// observation → the predicted next observation (adapters take one with `with_forecaster`).
+pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
+
 /// A World Action Model as the stateful engine drives it.
 ///
 /// Implementations live in the model crates (`crates/<id>/src/stateful.rs`) and delegate the
