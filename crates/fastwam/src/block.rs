@@ -35,9 +35,11 @@ impl BlockDims {
     }
 }
 
-/// `self_attn` (spec §3 steps 3–5): q/k/v projections D → A, full-width q/k RMSNorm, output A → D.
+/// `self_attn` (spec §3 steps 3–5) and `cross_attn` (step 6) — the same modules: q/k/v
+/// projections D → A, full-width q/k RMSNorm, output A → D. Self-attention uses [`Self::qkv`] +
+/// [`Self::attend`]; cross-attention [`Self::context_kv`] once per replan + [`Self::forward`].
 #[derive(Clone, Debug)]
-pub struct SelfAttention {
+pub struct Attention {
     q: Linear,
     k: Linear,
     v: Linear,
@@ -48,7 +50,7 @@ pub struct SelfAttention {
     head_dim: usize,
 }
 
-impl SelfAttention {
+impl Attention {
     pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
         let (d, a) = (dims.dim, dims.attn_dim());
         Ok(Self {
@@ -78,35 +80,6 @@ impl SelfAttention {
         let a = attention(q, k, v, mask, 1.0 / (self.head_dim as f64).sqrt())?;
         self.o.forward(&merge_heads(&a)?)
     }
-}
-
-/// `cross_attn` (spec §3 step 6): queries from the block, keys/values from the embedded context.
-#[derive(Clone, Debug)]
-pub struct CrossAttention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-    norm_q: RmsNorm,
-    norm_k: RmsNorm,
-    heads: usize,
-    head_dim: usize,
-}
-
-impl CrossAttention {
-    pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
-        let (d, a) = (dims.dim, dims.attn_dim());
-        Ok(Self {
-            q: Linear::new(d, a, vb.pp("q"))?,
-            k: Linear::new(d, a, vb.pp("k"))?,
-            v: Linear::new(d, a, vb.pp("v"))?,
-            o: Linear::new(a, d, vb.pp("o"))?,
-            norm_q: RmsNorm::new(a, eps, vb.pp("norm_q"))?,
-            norm_k: RmsNorm::new(a, eps, vb.pp("norm_k"))?,
-            heads: dims.heads,
-            head_dim: dims.head_dim,
-        })
-    }
 
     /// `k' = RMS(k(c))`, `v' = v(c)` `[B, H, L, d]` of the embedded context `c` — constant per
     /// replan, computed once into the condition.
@@ -119,8 +92,7 @@ impl CrossAttention {
     /// `Linear_o'(MHA(RMS(q'(y)), k', v'))`, all-true mask.
     pub fn forward(&self, y: &Tensor, context: &KvCache) -> Result<Tensor> {
         let q = norm_rope_heads(&self.q.forward(y)?, self.heads, &self.norm_q, None)?;
-        let a = attention(&q, &context.k, &context.v, None, 1.0 / (self.head_dim as f64).sqrt())?;
-        self.o.forward(&merge_heads(&a)?)
+        self.attend(&q, &context.k, &context.v, None)
     }
 }
 
@@ -191,8 +163,8 @@ pub(crate) fn ungrouped(x: &Tensor) -> Result<Tensor> {
 pub struct Block {
     /// `M_ℓ` as `[6, D]`, f32.
     modulation: Tensor,
-    self_attn: SelfAttention,
-    pub(crate) cross_attn: CrossAttention,
+    self_attn: Attention,
+    pub(crate) cross_attn: Attention,
     norm3: LayerNorm,
     ffn: Ffn,
     eps: f64,
@@ -203,8 +175,8 @@ impl Block {
         let modulation = vb.to_dtype(STREAM_DTYPE).get((1, 6, dims.dim), "modulation")?.reshape((6, dims.dim))?;
         Ok(Self {
             modulation,
-            self_attn: SelfAttention::new(dims, eps, vb.pp("self_attn"))?,
-            cross_attn: CrossAttention::new(dims, eps, vb.pp("cross_attn"))?,
+            self_attn: Attention::new(dims, eps, vb.pp("self_attn"))?,
+            cross_attn: Attention::new(dims, eps, vb.pp("cross_attn"))?,
             norm3: LayerNorm::new(dims.dim, eps, vb.pp("norm3").to_dtype(STREAM_DTYPE))?,
             ffn: Ffn::new(dims, vb.pp("ffn"))?,
             eps,
