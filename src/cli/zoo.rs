@@ -172,11 +172,11 @@ pub struct Built<M> {
     pub notes: Vec<String>,
 }
 
-/// A built model of any architecture.
+/// A built model of any architecture (boxed: the three differ in size by kilobytes).
 pub enum AnyModel {
-    Cosmos(Built<CosmosPolicy>),
-    Fastwam(Built<FastWamPolicy>),
-    Motus(Built<MotusPolicy>),
+    Cosmos(Box<Built<CosmosPolicy>>),
+    Fastwam(Box<Built<FastWamPolicy>>),
+    Motus(Box<Built<MotusPolicy>>),
 }
 
 /// Runs `$body` with `$b` bound to the [`Built`] inside an [`AnyModel`].
@@ -238,9 +238,9 @@ pub fn build(opts: &BuildOptions) -> Result<AnyModel> {
         ),
     };
     Ok(match opts.model {
-        ModelId::Cosmos => AnyModel::Cosmos(cosmos(opts, weights)?),
-        ModelId::Fastwam => AnyModel::Fastwam(fastwam(opts, weights)?),
-        ModelId::Motus => AnyModel::Motus(motus(opts, weights)?),
+        ModelId::Cosmos => AnyModel::Cosmos(Box::new(cosmos(opts, weights)?)),
+        ModelId::Fastwam => AnyModel::Fastwam(Box::new(fastwam(opts, weights)?)),
+        ModelId::Motus => AnyModel::Motus(Box::new(motus(opts, weights)?)),
     })
 }
 

@@ -1,11 +1,12 @@
 //! The Motus architecture configuration (spec §2): one [`Config`] of the three experts plus the
-//! sizes of the Qwen3-VL whose weights share the checkpoint.
+//! Qwen3-VL whose weights share the checkpoint.
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use wamachine_core::json::{Json, JsonError};
+use wamachine_qwen3vl::InvFreq;
 
-use crate::vlm::{VlmConfig, VlmTextConfig, VlmVisionConfig};
+use crate::vlm::VlmConfig;
 
 /// A configuration value outside its domain, or a config file that cannot be read.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -23,6 +24,18 @@ pub enum ConfigError {
 
 fn invalid(field: &str, value: impl ToString, expected: impl ToString) -> ConfigError {
     ConfigError::Invalid { field: field.to_string(), value: value.to_string(), expected: expected.to_string() }
+}
+
+/// A Qwen3-VL config error, its field named under `prefix`.
+fn vlm_error(prefix: &str, e: wamachine_qwen3vl::ConfigError) -> ConfigError {
+    match e {
+        wamachine_qwen3vl::ConfigError::Json(JsonError { path, reason }) => {
+            ConfigError::Json(JsonError { path: format!("{prefix}.{path}"), reason })
+        }
+        wamachine_qwen3vl::ConfigError::Invalid { field, value, expected } => {
+            ConfigError::Invalid { field: format!("{prefix}.{field}"), value, expected }
+        }
+    }
 }
 
 /// The video expert: the Wan2.2-TI2V DiT (spec §2.1). It owns the joint-attention head space
@@ -89,13 +102,14 @@ pub struct UndConfig {
 }
 
 /// The whole Motus network: three experts in `num_layers` coupled layer groups, plus the
-/// VLM sizes (its weights are in the checkpoint, owned by the VLM component).
+/// VLM (its weights are in the checkpoint, owned by the VLM component).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
     pub video: VideoConfig,
     pub action: ActionConfig,
     pub und: UndConfig,
+    /// With the official bf16-rounded rotary frequencies ([`InvFreq::Bf16`]).
     pub vlm: VlmConfig,
 }
 
@@ -128,7 +142,7 @@ impl Config {
                 eps: 1e-6,
             },
             und: UndConfig { dim: 512, ffn_dim: 2048, num_layers: 30, vlm_dim: 2048, eps: 1e-5 },
-            vlm: VlmConfig::qwen3_vl_2b(),
+            vlm: VlmConfig::motus_vlm(),
         }
     }
 
@@ -204,12 +218,12 @@ impl Config {
                 return Err(invalid(field, eps, "a finite value > 0"));
             }
         }
-        self.vlm.validate()?;
+        self.vlm.validate().map_err(|e| vlm_error("vlm", e))?;
         if self.und.vlm_dim != self.vlm.text.hidden_size {
             return Err(invalid(
                 "und.vlm_dim",
                 self.und.vlm_dim,
-                format!("vlm.text.hidden_size = {}", self.vlm.text.hidden_size),
+                format!("vlm.text_config.hidden_size = {}", self.vlm.text.hidden_size),
             ));
         }
         Ok(())
@@ -225,8 +239,8 @@ impl Config {
     }
 
     /// Builds the config of a golden `config.json` (official constructor arguments: the Wan
-    /// `wan_config_json`, `ActionExpertConfig`, `UndExpertConfig`, `qwen3vl_config_json`), for
-    /// any size of the architecture, and validates it.
+    /// `wan_config_json`, `ActionExpertConfig`, `UndExpertConfig`, `qwen3vl_config_json`: an HF
+    /// Qwen3-VL `config.json`), for any size of the architecture, and validates it.
     pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
         let wan = Json::root(json).field("wan_config_json")?;
         let defaults = json.get("wan_defaults_not_in_config_json");
@@ -306,46 +320,14 @@ impl Config {
             vlm_dim: und_json.field("vlm_input_dim")?.usize()?,
             eps: und_json.field("eps")?.f64()?,
         };
-        let vlm = vlm_from_json(&Json::root(json).field("qwen3vl_config_json")?)?;
+        let qwen = Json::root(json).field("qwen3vl_config_json")?;
+        // the official model holds its rotary frequencies in bf16 (built in bf16, cast to f32)
+        let vlm =
+            VlmConfig::from_hf_json(qwen.value()).map_err(|e| vlm_error(qwen.path(), e))?.with_inv_freq(InvFreq::Bf16);
         let cfg = Self { video, action, und, vlm };
         cfg.validate()?;
         Ok(cfg)
     }
-}
-
-fn vlm_from_json(q: &Json) -> Result<VlmConfig, ConfigError> {
-    let t = q.field("text_config")?;
-    let v = q.field("vision_config")?;
-    let tie = if t.value().get("tie_word_embeddings").is_some() {
-        t.field("tie_word_embeddings")?.bool()?
-    } else {
-        q.field("tie_word_embeddings")?.bool()?
-    };
-    Ok(VlmConfig {
-        text: VlmTextConfig {
-            hidden_size: t.field("hidden_size")?.usize()?,
-            num_layers: t.field("num_hidden_layers")?.usize()?,
-            num_heads: t.field("num_attention_heads")?.usize()?,
-            num_kv_heads: t.field("num_key_value_heads")?.usize()?,
-            head_dim: t.field("head_dim")?.usize()?,
-            intermediate_size: t.field("intermediate_size")?.usize()?,
-            vocab_size: t.field("vocab_size")?.usize()?,
-            attention_bias: t.field("attention_bias")?.bool()?,
-            tie_word_embeddings: tie,
-        },
-        vision: VlmVisionConfig {
-            depth: v.field("depth")?.usize()?,
-            hidden_size: v.field("hidden_size")?.usize()?,
-            intermediate_size: v.field("intermediate_size")?.usize()?,
-            in_channels: v.field("in_channels")?.usize()?,
-            patch_size: v.field("patch_size")?.usize()?,
-            temporal_patch_size: v.field("temporal_patch_size")?.usize()?,
-            num_position_embeddings: v.field("num_position_embeddings")?.usize()?,
-            out_hidden_size: v.field("out_hidden_size")?.usize()?,
-            spatial_merge_size: v.field("spatial_merge_size")?.usize()?,
-            deepstack_visual_indexes: v.field("deepstack_visual_indexes")?.usize_list()?,
-        },
-    })
 }
 
 #[cfg(test)]
@@ -384,7 +366,7 @@ mod tests {
         assert_eq!(field(c), "video.dim");
         let mut c = Config::robotwin2();
         c.vlm.vision.deepstack_visual_indexes = vec![5, 30];
-        assert_eq!(field(c), "vlm.vision.deepstack_visual_indexes");
+        assert_eq!(field(c), "vlm.vision_config.deepstack_visual_indexes");
     }
 
     #[test]

@@ -54,4 +54,4 @@ pub use model::{video_rope_axes, Motus, MotusInput, MotusOutput, StepContext};
 pub use nn::TimeCond;
 pub use sampler::{Frame0Reset, JointState, MotusSolver};
 pub use verify::verify;
-pub use vlm::{VisionLanguageEncoder, VlmConfig, VlmFeatures, VlmPrompt};
+pub use vlm::{VisionLanguageEncoder, VlmConfig, VlmFeatures, VlmKeys, VlmPrompt};

@@ -8,7 +8,7 @@
 //!   `und_expert.*` (every missing, mis-shaped or unexpected key is an error);
 //! - the VLM, `vlm_model.*`, owned by the Qwen3-VL component: skipped in the denoiser build by
 //!   the named rule [`VLM_SKIP`], and accounted for key by key and shape by shape against
-//!   [`VlmConfig::keys`](crate::VlmConfig::keys).
+//!   [`VlmKeys::keys`].
 
 use std::path::Path;
 
@@ -17,6 +17,7 @@ use wamachine_core::checkpoint::{build_strict, Checkpoint, CheckpointError, Form
 
 use crate::config::Config;
 use crate::model::Motus;
+use crate::vlm::VlmKeys;
 
 /// The key pattern of the VLM's weights and why the denoiser build skips them.
 pub const VLM_SKIP: (&str, &str) =

@@ -25,7 +25,7 @@ use crate::model::MotusInput;
 use crate::sampler::MotusSolver;
 use crate::vlm::{load_vlm, VlmFeatures};
 use wamachine_qwen3vl::verify::{check_forward, RowNames};
-use wamachine_qwen3vl::{Grid, Inputs, InvFreq, Probe as VlmProbe};
+use wamachine_qwen3vl::{Grid, Inputs, Probe as VlmProbe};
 
 /// Checkpoint files of a golden folder, in order of preference: the official DeepSpeed layout,
 /// then the de-duplicated canonical safetensors.
@@ -44,16 +44,9 @@ pub fn verify(golden: &Golden, report: &mut Report) -> Result<(), VerifyError> {
     let get = |name: &str| golden.tensor(name).cloned();
     use Kind::{SingleCall, Trajectory};
 
-    // VLM stage: Qwen3-VL on the recorded processor output
-    let qwen = golden
-        .config()
-        .get("qwen3vl_config_json")
-        .ok_or_else(|| VerifyError::Config("no `qwen3vl_config_json`".into()))?;
-    // the official model holds its rotary frequencies in bf16 (built in bf16, cast to f32)
-    let vlm_cfg = wamachine_qwen3vl::Config::from_hf_json(qwen)
-        .map_err(|e| VerifyError::Config(format!("qwen3vl_config_json: {e}")))?
-        .with_inv_freq(InvFreq::Bf16);
-    let vlm_model = load_vlm(&vlm_cfg, &path, DType::F32, &Device::Cpu)?;
+    // VLM stage: Qwen3-VL (bf16-rounded rotary frequencies, as `cfg.vlm`) on the recorded
+    // processor output
+    let vlm_model = load_vlm(&cfg.vlm, &path, DType::F32, &Device::Cpu)?;
     let vlm_inputs = Inputs {
         input_ids: get("in.vlm.input_ids")?,
         attention_mask: Some(get("in.vlm.attention_mask")?),

@@ -10,11 +10,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Result, Tensor};
-use serde::{Deserialize, Serialize};
 use wamachine_core::checkpoint::{Checkpoint, CheckpointError};
 use wamachine_qwen3vl::{Grid, Inputs, Qwen3VL, LM_HEAD_SKIP};
 
-use crate::config::ConfigError;
+/// The Qwen3-VL whose weights ship inside the Motus checkpoint: the `wamachine-qwen3vl` config.
+pub use wamachine_qwen3vl::Config as VlmConfig;
 
 /// Prefix of the VLM's keys in the canonical Motus state dict.
 pub const VLM_PREFIX: &str = "vlm_model.";
@@ -35,7 +35,7 @@ pub struct VlmPrompt {
 
 /// A vision-language model whose last hidden state feeds the und expert: the interface the
 /// Rust Qwen3-VL implements. It reads its weights under [`VLM_PREFIX`] of the Motus checkpoint
-/// ([`VlmConfig::keys`] lists them).
+/// ([`VlmKeys::keys`] lists them).
 pub trait VisionLanguageEncoder {
     /// `hidden_states[-1]` of the language model (= the output of its final RMSNorm).
     fn encode(&self, prompt: &VlmPrompt) -> Result<VlmFeatures>;
@@ -55,12 +55,11 @@ impl VisionLanguageEncoder for Qwen3VL {
 }
 
 /// Loads the Qwen3-VL stored under [`VLM_PREFIX`] of a Motus checkpoint (the official torch file
-/// or the canonical safetensors) strictly, in `dtype` on `device`. `cfg` is the full Qwen3-VL
-/// config (HF `config.json`; [`VlmConfig`] holds only the sizes); the official Motus numerics
-/// use bf16-rounded rotary frequencies (`wamachine_qwen3vl::Config::motus_vlm`,
-/// `with_inv_freq(InvFreq::Bf16)`).
+/// or the canonical safetensors) strictly, in `dtype` on `device`. The official Motus numerics
+/// use bf16-rounded rotary frequencies (`VlmConfig::motus_vlm`, `with_inv_freq(InvFreq::Bf16)`),
+/// as [`Config::vlm`](crate::Config::vlm) holds them.
 pub fn load_vlm(
-    cfg: &wamachine_qwen3vl::Config,
+    cfg: &VlmConfig,
     path: impl AsRef<Path>,
     dtype: DType,
     device: &Device,
@@ -90,120 +89,58 @@ impl VlmFeatures {
     }
 }
 
-/// Qwen3-VL language model sizes (the stock Hugging Face `text_config`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct VlmTextConfig {
-    pub hidden_size: usize,
-    pub num_layers: usize,
-    pub num_heads: usize,
-    pub num_kv_heads: usize,
-    pub head_dim: usize,
-    pub intermediate_size: usize,
-    pub vocab_size: usize,
-    pub attention_bias: bool,
-    /// `lm_head.weight` is `embed_tokens.weight` (then the file's `lm_head` is an alias).
-    pub tie_word_embeddings: bool,
-}
-
-/// Qwen3-VL vision tower sizes (`vision_config`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct VlmVisionConfig {
-    pub depth: usize,
-    pub hidden_size: usize,
-    pub intermediate_size: usize,
-    pub in_channels: usize,
-    pub patch_size: usize,
-    pub temporal_patch_size: usize,
-    pub num_position_embeddings: usize,
-    pub out_hidden_size: usize,
-    pub spatial_merge_size: usize,
-    /// Vision blocks after which a DeepStack merger taps the features.
-    pub deepstack_visual_indexes: Vec<usize>,
-}
-
-/// The Qwen3-VL whose weights ship inside the Motus checkpoint.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct VlmConfig {
-    pub text: VlmTextConfig,
-    pub vision: VlmVisionConfig,
-}
-
-impl VlmConfig {
-    /// Qwen3-VL-2B-Instruct (spec §2.4): 2,127,532,032 parameters.
-    pub fn qwen3_vl_2b() -> Self {
-        Self {
-            text: VlmTextConfig {
-                hidden_size: 2048,
-                num_layers: 28,
-                num_heads: 16,
-                num_kv_heads: 8,
-                head_dim: 128,
-                intermediate_size: 6144,
-                vocab_size: 151936,
-                attention_bias: false,
-                tie_word_embeddings: true,
-            },
-            vision: VlmVisionConfig {
-                depth: 24,
-                hidden_size: 1024,
-                intermediate_size: 4096,
-                in_channels: 3,
-                patch_size: 16,
-                temporal_patch_size: 2,
-                num_position_embeddings: 2304,
-                out_hidden_size: 2048,
-                spatial_merge_size: 2,
-                deepstack_visual_indexes: vec![5, 11, 17],
-            },
-        }
-    }
-
-    /// Checks the sizes; the error names the first bad field.
-    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
-        let (t, v) = (&self.text, &self.vision);
-        let positive = [
-            ("vlm.text.hidden_size", t.hidden_size),
-            ("vlm.text.num_layers", t.num_layers),
-            ("vlm.text.num_heads", t.num_heads),
-            ("vlm.text.num_kv_heads", t.num_kv_heads),
-            ("vlm.text.head_dim", t.head_dim),
-            ("vlm.text.intermediate_size", t.intermediate_size),
-            ("vlm.text.vocab_size", t.vocab_size),
-            ("vlm.vision.depth", v.depth),
-            ("vlm.vision.hidden_size", v.hidden_size),
-            ("vlm.vision.intermediate_size", v.intermediate_size),
-            ("vlm.vision.in_channels", v.in_channels),
-            ("vlm.vision.patch_size", v.patch_size),
-            ("vlm.vision.temporal_patch_size", v.temporal_patch_size),
-            ("vlm.vision.num_position_embeddings", v.num_position_embeddings),
-            ("vlm.vision.out_hidden_size", v.out_hidden_size),
-            ("vlm.vision.spatial_merge_size", v.spatial_merge_size),
-        ];
-        for (field, value) in positive {
-            if value == 0 {
-                return Err(ConfigError::Invalid {
-                    field: field.into(),
-                    value: "0".into(),
-                    expected: "a positive integer".into(),
-                });
-            }
-        }
-        if let Some(bad) = v.deepstack_visual_indexes.iter().find(|&&i| i >= v.depth) {
-            return Err(ConfigError::Invalid {
-                field: "vlm.vision.deepstack_visual_indexes".into(),
-                value: bad.to_string(),
-                expected: format!("vision block indices below vlm.vision.depth = {}", v.depth),
-            });
-        }
-        Ok(())
-    }
-
+/// The `vlm_model.*` part of a Motus checkpoint, as a [`VlmConfig`] sizes it.
+pub trait VlmKeys {
     /// Every key (with [`VLM_PREFIX`]) and shape of the VLM weights in the canonical state dict.
     /// The tied `lm_head.weight` is not a key of its own (the file's copy is an alias).
-    pub fn keys(&self) -> BTreeMap<String, Vec<usize>> {
+    fn keys(&self) -> BTreeMap<String, Vec<usize>>;
+
+    /// Parameters of the VLM (elements over [`Self::keys`]).
+    fn param_count(&self) -> usize {
+        self.keys().values().map(|s| s.iter().product::<usize>()).sum()
+    }
+
+    /// Accounts for the checkpoint's VLM part: its keys under [`VLM_PREFIX`] must be exactly
+    /// [`Self::keys`] with the same shapes. Every missing, mis-shaped and unexpected key is
+    /// reported together, as the strict loader does for the denoiser's keys.
+    fn check_checkpoint(&self, ckpt: &Checkpoint) -> std::result::Result<(), CheckpointError> {
+        let file = ckpt.file().to_string();
+        let expected = self.keys();
+        let mut problems = Vec::new();
+        let missing: Vec<String> = expected.keys().filter(|k| ckpt.info(k).is_none()).cloned().collect();
+        if !missing.is_empty() {
+            problems.push(CheckpointError::MissingKeys { file: file.clone(), keys: missing });
+        }
+        for (key, shape) in &expected {
+            if let Some(info) = ckpt.info(key) {
+                if &info.shape != shape {
+                    problems.push(CheckpointError::ShapeMismatch {
+                        file: file.clone(),
+                        key: key.clone(),
+                        expected: shape.clone(),
+                        found: info.shape.clone(),
+                    });
+                }
+            }
+        }
+        let unexpected: Vec<String> = ckpt
+            .keys()
+            .filter(|k| k.starts_with(VLM_PREFIX) && !expected.contains_key(*k))
+            .map(str::to_string)
+            .collect();
+        if !unexpected.is_empty() {
+            problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(CheckpointError::Mismatch { file, problems })
+        }
+    }
+}
+
+impl VlmKeys for VlmConfig {
+    fn keys(&self) -> BTreeMap<String, Vec<usize>> {
         let (t, v) = (&self.text, &self.vision);
         let mut keys = BTreeMap::new();
         let mut add = |name: String, shape: Vec<usize>| {
@@ -245,9 +182,9 @@ impl VlmConfig {
             add(format!("{m}.linear_fc2.bias"), vec![v.out_hidden_size]);
         }
         let lm = "model.language_model";
-        let (h, q, kv) = (t.hidden_size, t.num_heads * t.head_dim, t.num_kv_heads * t.head_dim);
+        let (h, q, kv) = (t.hidden_size, t.num_attention_heads * t.head_dim, t.num_key_value_heads * t.head_dim);
         add(format!("{lm}.embed_tokens.weight"), vec![t.vocab_size, h]);
-        for l in 0..t.num_layers {
+        for l in 0..t.num_hidden_layers {
             let b = format!("{lm}.layers.{l}");
             for (proj, out, inp) in [("q_proj", q, h), ("k_proj", kv, h), ("v_proj", kv, h), ("o_proj", h, q)] {
                 add(format!("{b}.self_attn.{proj}.weight"), vec![out, inp]);
@@ -268,48 +205,5 @@ impl VlmConfig {
             add("lm_head.weight".into(), vec![t.vocab_size, h]);
         }
         keys
-    }
-
-    /// Parameters of the VLM (elements over [`Self::keys`]).
-    pub fn param_count(&self) -> usize {
-        self.keys().values().map(|s| s.iter().product::<usize>()).sum()
-    }
-
-    /// Accounts for the checkpoint's VLM part: its keys under [`VLM_PREFIX`] must be exactly
-    /// [`Self::keys`] with the same shapes. Every missing, mis-shaped and unexpected key is
-    /// reported together, as the strict loader does for the denoiser's keys.
-    pub fn check_checkpoint(&self, ckpt: &Checkpoint) -> std::result::Result<(), CheckpointError> {
-        let file = ckpt.file().to_string();
-        let expected = self.keys();
-        let mut problems = Vec::new();
-        let missing: Vec<String> = expected.keys().filter(|k| ckpt.info(k).is_none()).cloned().collect();
-        if !missing.is_empty() {
-            problems.push(CheckpointError::MissingKeys { file: file.clone(), keys: missing });
-        }
-        for (key, shape) in &expected {
-            if let Some(info) = ckpt.info(key) {
-                if &info.shape != shape {
-                    problems.push(CheckpointError::ShapeMismatch {
-                        file: file.clone(),
-                        key: key.clone(),
-                        expected: shape.clone(),
-                        found: info.shape.clone(),
-                    });
-                }
-            }
-        }
-        let unexpected: Vec<String> = ckpt
-            .keys()
-            .filter(|k| k.starts_with(VLM_PREFIX) && !expected.contains_key(*k))
-            .map(str::to_string)
-            .collect();
-        if !unexpected.is_empty() {
-            problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(CheckpointError::Mismatch { file, problems })
-        }
     }
 }

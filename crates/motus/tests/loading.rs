@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use common::{assert_bitwise, golden_call, golden_config, golden_model, GOLDEN};
 use wamachine_core::checkpoint::{Checkpoint, KeyMap};
 use wamachine_core::SplitDit;
-use wamachine_motus::{key_map, load, VLM_SKIP};
+use wamachine_motus::{key_map, load, VlmKeys, VLM_SKIP};
 
 #[test]
 fn deepspeed_file_collapses_aliases_and_matches_the_safetensors() {

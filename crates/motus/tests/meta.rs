@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device};
 use wamachine_core::checkpoint::MetaBackend;
-use wamachine_motus::{Config, Motus, VlmConfig, VLM_SKIP};
+use wamachine_motus::{Config, Motus, VlmConfig, VlmKeys, VLM_SKIP};
 
 const KEYS_TSV: &str = include_str!("../../../docs/specs/motus.keys.tsv");
 
@@ -54,7 +54,7 @@ fn full_size_parameter_counts_and_exact_key_set() {
 
     // the VLM keys are the VLM component's, accounted for by its own key list
     let vlm = VlmConfig::qwen3_vl_2b().keys();
-    assert_eq!(cfg.vlm, VlmConfig::qwen3_vl_2b());
+    assert_eq!(cfg.vlm, VlmConfig::motus_vlm());
     assert_eq!(count(&vlm, "vlm_model."), 2_127_532_032);
     assert_eq!(count(&dit, "") + count(&vlm, "") - 22_528, 8_022_341_326);
 

@@ -55,6 +55,7 @@ fn small_config() -> Config {
         set(&mut j, &["UndExpertConfig", k], v.into());
     }
     set(&mut j, &["qwen3vl_config_json", "text_config", "hidden_size"], 40.into());
+    set(&mut j, &["qwen3vl_config_json", "vision_config", "out_hidden_size"], 40.into());
     Config::from_golden_json(&j).unwrap()
 }
 

@@ -1,7 +1,9 @@
 //! [`Config`]: the Hugging Face `config.json` of `Qwen3VLForConditionalGeneration`
 //! (`text_config`, `vision_config`, special token ids), with the real variant
-//! [`Config::qwen3_vl_2b`] and a strict reader [`Config::from_hf_json`].
+//! [`Config::qwen3_vl_2b`] and a strict reader [`Config::from_hf_json`]. The serde form (a
+//! model file's table) has the same field names, `rope_scaling` flattened into `text_config`.
 
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use wamachine_core::json::{Json, JsonError};
 use wamachine_core::nn::Activation;
@@ -21,7 +23,8 @@ pub enum ConfigError {
 /// holds it rounded to bf16 — Motus builds its VLM with `_from_config(torch_dtype=bf16)` and
 /// `.to(bf16)`, so the official Motus numerics (and its goldens, cast back to f32) use the
 /// rounded frequencies for both the text M-RoPE and the vision rotary.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum InvFreq {
     F32,
     Bf16,
@@ -38,7 +41,8 @@ impl InvFreq {
 }
 
 /// The language model (`text_config`, HF `Qwen3VLTextConfig`).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TextConfig {
     pub hidden_size: usize,
     pub num_hidden_layers: usize,
@@ -51,6 +55,7 @@ pub struct TextConfig {
     pub rope_theta: f64,
     /// `mrope_section` = (t, h, w) frequency counts; t takes what the interleaved h/w slots leave.
     pub mrope_section: [usize; 3],
+    #[serde(with = "hf_act")]
     pub hidden_act: Activation,
     pub attention_bias: bool,
     /// `lm_head.weight` = `embed_tokens.weight` (the encoder never reads `lm_head`).
@@ -60,7 +65,8 @@ pub struct TextConfig {
 }
 
 /// The vision tower (`vision_config`, HF `Qwen3VLVisionConfig`).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VisionConfig {
     pub depth: usize,
     pub hidden_size: usize,
@@ -75,15 +81,19 @@ pub struct VisionConfig {
     pub num_position_embeddings: usize,
     /// Vision blocks whose outputs feed the DeepStack mergers (merger j → text layer j).
     pub deepstack_visual_indexes: Vec<usize>,
+    #[serde(with = "hf_act")]
     pub hidden_act: Activation,
     /// Precision of the 2-D rotary frequencies (not in `config.json`; HF default f32).
     pub inv_freq: InvFreq,
 }
 
 /// `Qwen3VLForConditionalGeneration` as far as the last hidden state needs it.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Config {
+    #[serde(rename = "text_config")]
     pub text: TextConfig,
+    #[serde(rename = "vision_config")]
     pub vision: VisionConfig,
     pub image_token_id: u32,
     pub video_token_id: u32,
@@ -316,13 +326,39 @@ impl Config {
     }
 }
 
-/// HF `ACT2FN` names of the activations Qwen3-VL uses.
+/// The HF `ACT2FN` name of an activation.
+fn act_name(act: Activation) -> &'static str {
+    match act {
+        Activation::Silu => "silu",
+        Activation::GeluTanh => "gelu_pytorch_tanh",
+        Activation::GeluErf => "gelu",
+    }
+}
+
+/// The activation of an HF `ACT2FN` name.
+fn act_from_name(name: &str) -> Option<Activation> {
+    [Activation::Silu, Activation::GeluTanh, Activation::GeluErf].into_iter().find(|&a| act_name(a) == name)
+}
+
+const ACT_NAMES: &str = "\"silu\", \"gelu_pytorch_tanh\" or \"gelu\"";
+
 fn activation(j: &Json) -> Result<Activation, JsonError> {
-    match j.value().as_str() {
-        Some("silu") => Ok(Activation::Silu),
-        Some("gelu_pytorch_tanh") => Ok(Activation::GeluTanh),
-        Some("gelu") => Ok(Activation::GeluErf),
-        _ => Err(j.invalid("\"silu\", \"gelu_pytorch_tanh\" or \"gelu\"")),
+    j.value().as_str().and_then(act_from_name).ok_or_else(|| j.invalid(ACT_NAMES))
+}
+
+/// Serde of an activation by its HF name.
+mod hf_act {
+    use serde::{de::Error, Deserialize, Deserializer, Serializer};
+
+    use super::{act_from_name, act_name, Activation, ACT_NAMES};
+
+    pub fn serialize<S: Serializer>(act: &Activation, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(act_name(*act))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Activation, D::Error> {
+        let name = String::deserialize(d)?;
+        act_from_name(&name).ok_or_else(|| D::Error::custom(format!("activation \"{name}\", expected {ACT_NAMES}")))
     }
 }
 
@@ -351,6 +387,21 @@ mod tests {
     #[test]
     fn real_variant_is_consistent() {
         Config::qwen3_vl_2b().validate().unwrap();
+    }
+
+    #[test]
+    fn serde_form_uses_the_hf_names() {
+        for cfg in [Config::motus_vlm(), Config::from_hf_json(&golden_json()).unwrap()] {
+            let value = serde_json::to_value(&cfg).unwrap();
+            assert_eq!(value["text_config"]["hidden_act"], "silu");
+            assert_eq!(value["vision_config"]["hidden_act"], "gelu_pytorch_tanh");
+            assert_eq!(serde_json::from_value::<Config>(value).unwrap(), cfg);
+        }
+        let mut value = serde_json::to_value(Config::motus_vlm()).unwrap();
+        assert_eq!(value["text_config"]["inv_freq"], "bf16");
+        value["vision_config"]["hidden_act"] = "relu".into();
+        let err = serde_json::from_value::<Config>(value).unwrap_err().to_string();
+        assert!(err.contains("\"relu\""), "{err}");
     }
 
     #[test]
