@@ -3,13 +3,15 @@
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use wamachine_core::json::{Json, JsonError};
 
 /// A configuration value that is missing, malformed or outside what the architecture allows.
 /// `field` is the dotted path of the offending value (e.g. `video_dit_config.num_heads`).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ConfigError {
-    #[error("config `{field}`: missing or not {expected}")]
-    Missing { field: String, expected: &'static str },
+    /// A golden `config.json` lacks a field or holds one of the wrong type.
+    #[error("config.json: {0}")]
+    Json(#[from] JsonError),
     #[error("config `{field}` = {value}: {reason}")]
     Invalid { field: String, value: String, reason: String },
     #[error("model file: {0}")]
@@ -132,7 +134,8 @@ impl Config {
     /// Flags this runtime does not implement must have the value of the released model; each
     /// error names the offending field.
     pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
-        let v = Section::new(json, "video_dit_config")?;
+        let root = Json::root(json);
+        let v = section(&root, "video_dit_config")?;
         for (flag, want) in [
             ("has_image_input", false),
             ("seperated_timestep", true),
@@ -144,43 +147,43 @@ impl Config {
             ("has_ref_conv", false),
             ("add_control_adapter", false),
         ] {
-            v.expect_bool(flag, want)?;
+            expect_bool(&v, flag, want)?;
         }
-        v.expect_str("video_attention_mask_mode", "first_frame_causal")?;
-        let patch = v.usize_array::<3>("patch_size")?;
+        expect_str(&v, "video_attention_mask_mode", "first_frame_causal")?;
+        let patch = usize_array::<3>(&v, "patch_size")?;
         let video = VideoConfig {
-            num_layers: v.usize("num_layers")?,
-            hidden_dim: v.usize("hidden_dim")?,
-            num_heads: v.usize("num_heads")?,
-            head_dim: v.usize("attn_head_dim")?,
-            ffn_dim: v.usize("ffn_dim")?,
-            freq_dim: v.usize("freq_dim")?,
-            text_dim: v.usize("text_dim")?,
-            in_dim: v.usize("in_dim")?,
-            out_dim: v.usize("out_dim")?,
+            num_layers: v.field("num_layers")?.usize()?,
+            hidden_dim: v.field("hidden_dim")?.usize()?,
+            num_heads: v.field("num_heads")?.usize()?,
+            head_dim: v.field("attn_head_dim")?.usize()?,
+            ffn_dim: v.field("ffn_dim")?.usize()?,
+            freq_dim: v.field("freq_dim")?.usize()?,
+            text_dim: v.field("text_dim")?.usize()?,
+            in_dim: v.field("in_dim")?.usize()?,
+            out_dim: v.field("out_dim")?.usize()?,
             patch_size: patch,
-            eps: v.f64("eps")?,
+            eps: v.field("eps")?.f64()?,
         };
-        let a = Section::new(json, "action_dit_config")?;
+        let a = section(&root, "action_dit_config")?;
         let action = ActionConfig {
-            num_layers: a.usize("num_layers")?,
-            hidden_dim: a.usize("hidden_dim")?,
-            num_heads: a.usize("num_heads")?,
-            head_dim: a.usize("attn_head_dim")?,
-            ffn_dim: a.usize("ffn_dim")?,
-            freq_dim: a.usize("freq_dim")?,
-            text_dim: a.usize("text_dim")?,
-            action_dim: a.usize("action_dim")?,
-            eps: a.f64("eps")?,
+            num_layers: a.field("num_layers")?.usize()?,
+            hidden_dim: a.field("hidden_dim")?.usize()?,
+            num_heads: a.field("num_heads")?.usize()?,
+            head_dim: a.field("attn_head_dim")?.usize()?,
+            ffn_dim: a.field("ffn_dim")?.usize()?,
+            freq_dim: a.field("freq_dim")?.usize()?,
+            text_dim: a.field("text_dim")?.usize()?,
+            action_dim: a.field("action_dim")?.usize()?,
+            eps: a.field("eps")?.f64()?,
         };
-        let m = Section::new(json, "mot")?;
-        let order = m.get("mixtures_order")?;
+        let m = section(&root, "mot")?;
+        let order = m.field("mixtures_order")?.value();
         if order != &serde_json::json!(["video", "action"]) {
             return Err(invalid("mot.mixtures_order", order, "must be [\"video\", \"action\"]"));
         }
-        let w = Section::new(json, "fastwam")?;
-        w.expect_str("cls", "FastWAMIDM")?;
-        let text_dim = w.usize("text_dim")?;
+        let w = section(&root, "fastwam")?;
+        expect_str(&w, "cls", "FastWAMIDM")?;
+        let text_dim = w.field("text_dim")?.usize()?;
         if text_dim != video.text_dim || text_dim != action.text_dim {
             return Err(invalid(
                 "fastwam.text_dim",
@@ -188,30 +191,30 @@ impl Config {
                 format!("must equal both experts' text_dim ({} / {})", video.text_dim, action.text_dim),
             ));
         }
-        if w.usize("video_num_train_timesteps")? != 1000 || w.usize("action_num_train_timesteps")? != 1000 {
-            return Err(invalid(
-                "fastwam.video_num_train_timesteps",
-                w.get("video_num_train_timesteps")?,
-                "only 1000 train timesteps (t = 1000·σ) are supported",
-            ));
+        let train = w.field("video_num_train_timesteps")?;
+        if train.usize()? != 1000 || w.field("action_num_train_timesteps")?.usize()? != 1000 {
+            let reason = "only 1000 train timesteps (t = 1000·σ) are supported";
+            return Err(invalid("fastwam.video_num_train_timesteps", train.value(), reason));
         }
-        if !w.get("sigma_shift_override")?.is_null() {
-            return Err(invalid("fastwam.sigma_shift_override", w.get("sigma_shift_override")?, "must be null"));
+        let sigma_shift = w.field("sigma_shift_override")?.value();
+        if !sigma_shift.is_null() {
+            return Err(invalid("fastwam.sigma_shift_override", sigma_shift, "must be null"));
         }
-        if w.f64("text_cfg_scale")? != 1.0 {
+        let cfg_scale = w.field("text_cfg_scale")?.f64()?;
+        if cfg_scale != 1.0 {
             return Err(invalid(
                 "fastwam.text_cfg_scale",
-                w.f64("text_cfg_scale")?,
+                cfg_scale,
                 "classifier-free guidance is not used (must be 1.0)",
             ));
         }
         let sampler = SamplerConfig {
-            num_inference_steps: w.usize("num_inference_steps")?,
-            video_shift: w.f64("video_infer_shift")?,
-            action_shift: w.f64("action_infer_shift")?,
+            num_inference_steps: w.field("num_inference_steps")?.usize()?,
+            video_shift: w.field("video_infer_shift")?.f64()?,
+            action_shift: w.field("action_infer_shift")?.f64()?,
         };
-        let d = Section::new(json, "derived")?;
-        let latent = d.usize_array::<5>("latent_shape")?;
+        let d = section(&root, "derived")?;
+        let latent = usize_array::<5>(&d, "latent_shape")?;
         if latent[1] != video.in_dim {
             return Err(invalid(
                 "derived.latent_shape",
@@ -219,15 +222,15 @@ impl Config {
                 format!("channel dim must equal video in_dim {}", video.in_dim),
             ));
         }
-        let inputs = Section::new(json, "inputs")?;
+        let inputs = section(&root, "inputs")?;
         let sizes = Sizes {
             latent_frames: latent[2],
             latent_height: latent[3],
             latent_width: latent[4],
-            action_horizon: inputs.usize("action_horizon")?,
-            text_len: inputs.usize("text_len")?,
+            action_horizon: inputs.field("action_horizon")?.usize()?,
+            text_len: inputs.field("text_len")?.usize()?,
         };
-        let cfg = Self { video, action, proprio_dim: w.usize("proprio_dim")?, sampler, sizes };
+        let cfg = Self { video, action, proprio_dim: w.field("proprio_dim")?.usize()?, sampler, sizes };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -369,74 +372,42 @@ impl ActionConfig {
     }
 }
 
-/// One object of the golden `config.json`, with typed getters naming `section.key` on error.
-struct Section<'a> {
-    name: &'static str,
-    value: &'a Value,
+/// The object `name` of the golden `config.json`.
+fn section<'a>(root: &Json<'a>, name: &str) -> Result<Json<'a>, JsonError> {
+    let section = root.field(name)?;
+    if section.value().is_object() {
+        Ok(section)
+    } else {
+        Err(section.invalid("an object"))
+    }
 }
 
-impl<'a> Section<'a> {
-    fn new(json: &'a Value, name: &'static str) -> Result<Self, ConfigError> {
-        match json.get(name) {
-            Some(value) if value.is_object() => Ok(Self { name, value }),
-            _ => Err(ConfigError::Missing { field: name.to_string(), expected: "an object" }),
-        }
-    }
+/// `key` of `section`: exactly `N` non-negative integers.
+fn usize_array<const N: usize>(section: &Json, key: &str) -> Result<[usize; N], ConfigError> {
+    let j = section.field(key)?;
+    let items = j.usize_list()?;
+    <[usize; N]>::try_from(items.as_slice()).map_err(|_| invalid(j.path(), j.value(), format!("must have {N} entries")))
+}
 
-    fn field(&self, key: &str) -> String {
-        format!("{}.{key}", self.name)
+/// `key` of `section` must be `want`, the released model's value.
+fn expect_bool(section: &Json, key: &str, want: bool) -> Result<(), ConfigError> {
+    let j = section.field(key)?;
+    let got = j.bool()?;
+    if got == want {
+        Ok(())
+    } else {
+        Err(invalid(j.path(), got, format!("only {want} is supported (the released Fast-WAM-IDM)")))
     }
+}
 
-    fn get(&self, key: &str) -> Result<&'a Value, ConfigError> {
-        self.value.get(key).ok_or_else(|| ConfigError::Missing { field: self.field(key), expected: "present" })
-    }
-
-    fn usize(&self, key: &str) -> Result<usize, ConfigError> {
-        let v = self.get(key)?;
-        v.as_u64()
-            .and_then(|n| usize::try_from(n).ok())
-            .ok_or_else(|| ConfigError::Missing { field: self.field(key), expected: "a non-negative integer" })
-    }
-
-    fn f64(&self, key: &str) -> Result<f64, ConfigError> {
-        self.get(key)?.as_f64().ok_or_else(|| ConfigError::Missing { field: self.field(key), expected: "a number" })
-    }
-
-    fn usize_array<const N: usize>(&self, key: &str) -> Result<[usize; N], ConfigError> {
-        let err = || ConfigError::Missing { field: self.field(key), expected: "an array of non-negative integers" };
-        let items = self.get(key)?.as_array().ok_or_else(err)?;
-        if items.len() != N {
-            return Err(invalid(&self.field(key), self.get(key)?, format!("must have {N} entries")));
-        }
-        let mut out = [0; N];
-        for (o, item) in out.iter_mut().zip(items) {
-            *o = item.as_u64().and_then(|n| usize::try_from(n).ok()).ok_or_else(err)?;
-        }
-        Ok(out)
-    }
-
-    fn expect_bool(&self, key: &str, want: bool) -> Result<(), ConfigError> {
-        let got = self
-            .get(key)?
-            .as_bool()
-            .ok_or_else(|| ConfigError::Missing { field: self.field(key), expected: "a boolean" })?;
-        if got == want {
-            Ok(())
-        } else {
-            Err(invalid(&self.field(key), got, format!("only {want} is supported (the released Fast-WAM-IDM)")))
-        }
-    }
-
-    fn expect_str(&self, key: &str, want: &str) -> Result<(), ConfigError> {
-        let got = self
-            .get(key)?
-            .as_str()
-            .ok_or_else(|| ConfigError::Missing { field: self.field(key), expected: "a string" })?;
-        if got == want {
-            Ok(())
-        } else {
-            Err(invalid(&self.field(key), got, format!("only `{want}` is supported")))
-        }
+/// `key` of `section` must be `want`.
+fn expect_str(section: &Json, key: &str, want: &str) -> Result<(), ConfigError> {
+    let j = section.field(key)?;
+    let got = j.str()?;
+    if got == want {
+        Ok(())
+    } else {
+        Err(invalid(j.path(), got, format!("only `{want}` is supported")))
     }
 }
 
@@ -501,6 +472,10 @@ mod tests {
         json["action_dit_config"].as_object_mut().unwrap().remove("ffn_dim");
         let err = Config::from_golden_json(&json).unwrap_err().to_string();
         assert!(err.contains("`action_dit_config.ffn_dim`"), "{err}");
+        let mut json = golden_json();
+        json["inputs"]["text_len"] = "six".into();
+        let err = Config::from_golden_json(&json).unwrap_err();
+        assert!(matches!(&err, ConfigError::Json(e) if e.path == "inputs.text_len"), "{err}");
     }
 
     #[test]
