@@ -386,20 +386,11 @@ pub fn motus_config() -> wamachine_motus::Config {
     cfg
 }
 
-/// The golden Motus VLM (Qwen3-VL at width 48, patch 4) config.
-pub fn motus_vlm_config() -> Result<wamachine_qwen3vl::Config> {
-    let j = json(MOTUS_JSON);
-    wamachine_qwen3vl::Config::from_hf_json(&j["qwen3vl_config_json"]).map_err(|e| bad("qwen3vl config", e))
-}
-
 /// Motus end to end (tiny: head and wrist cameras 24×32, model image 64×64; full: RoboTwin
 /// 240×320 cameras → 384×320).
 pub fn motus_with(b: &Build, mode: Mode) -> Result<WamPolicy<MotusKit>> {
-    let (cfg, qcfg) = if b.tiny_size() {
-        (motus_config(), motus_vlm_config()?)
-    } else {
-        (wamachine_motus::Config::robotwin2(), wamachine_qwen3vl::Config::motus_vlm())
-    };
+    let cfg = if b.tiny_size() { motus_config() } else { wamachine_motus::Config::robotwin2() };
+    let qcfg = cfg.vlm.clone();
     let model = Motus::new(&cfg, b.vb(3))?;
     let vlm = Qwen3VL::new(&qcfg, b.vb(4))?;
     let (ip, pre) = if b.tiny_size() {
@@ -440,7 +431,7 @@ mod tests {
     #[test]
     fn qwen_tokenizer_carries_the_configs_vision_ids() {
         // tiny (golden Motus VLM) and full (Qwen3-VL-2B) ids both pass the processor's check
-        for cfg in [motus_vlm_config().unwrap(), wamachine_qwen3vl::Config::motus_vlm()] {
+        for cfg in [motus_config().vlm, wamachine_motus::Config::robotwin2().vlm] {
             let p = Processor::new(qwen_tokenizer(&cfg).unwrap(), ImageProcessor::for_config(&cfg), &cfg).unwrap();
             let ids = p.encode(&wamachine_qwen3vl::text_then_image_turn("stack the cups", 2)).unwrap();
             assert_eq!(ids.iter().filter(|&&i| i == cfg.image_token_id).count(), 2);
