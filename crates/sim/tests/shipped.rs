@@ -4,20 +4,21 @@
 
 use candle_core::Device;
 use wamachine_sim::tiny::policy::ModelFile;
-use wamachine_sim::tiny::{TinyPolicy, TinySpec, TrainConfig, TrainReport};
+use wamachine_sim::tiny::{read_train_log, TinyPolicy, TinySpec, TrainConfig, SHIPPED_STAGES};
 use wamachine_sim::{demonstrate, evaluate, DemoConfig, EpisodeSpec, Expert, Split, TaskConfig};
 
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny");
 
 /// Held-out episodes of the closed-loop check (fixed seeds; goals cycle red, green, blue).
 const EPISODES: u64 = 12;
-/// Lowest native successes accepted on them (README "Tests": 2/12 measured at release).
-const MIN_SUCCESSES: usize = 1;
+/// Lowest native successes accepted on them (README "Tests": 5/12 measured at release).
+const MIN_SUCCESSES: usize = 3;
 /// Held-out episodes whose expert chunks the imitation check compares with.
 const IMITATION_EPISODES: u64 = 6;
 /// Highest accepted mean squared error of the sampled chunk against the expert's (README
-/// "Tests": 0.194 measured at release; always predicting zero scores 0.326).
-const MAX_ACTION_MSE: f64 = 0.25;
+/// "Tests": 0.097 measured at release, 0.194 after stage 1 alone; always predicting zero
+/// scores 0.326).
+const MAX_ACTION_MSE: f64 = 0.15;
 
 #[test]
 fn shipped_checkpoint_is_the_documented_recipe() {
@@ -25,15 +26,26 @@ fn shipped_checkpoint_is_the_documented_recipe() {
     assert_eq!(file.task, TaskConfig::reacher(), "config.json task = TaskConfig::reacher()");
     assert_eq!(file.tiny, TinySpec::shipped(), "config.json size = TinySpec::shipped()");
     assert_eq!(file.stats.mean.len(), file.tiny.latent_channels());
-    let text = std::fs::read_to_string(format!("{DIR}/train.json")).unwrap();
-    let report: TrainReport = serde_json::from_str(&text).unwrap();
-    // The shipped run carried a wall-clock safety stop (`max_seconds`) that did not trigger.
-    let recipe = TrainConfig { max_seconds: None, ..report.train.clone() };
-    assert_eq!(recipe, TrainConfig::shipped(), "train.json recipe = TrainConfig::shipped()");
-    assert_eq!(report.steps_done, report.train.steps, "the run was not cut short");
-    assert_eq!(report.stats, file.stats);
-    let (first, last) = (&report.curve[0], report.curve.last().unwrap());
+    let log = read_train_log(DIR.as_ref()).unwrap();
+    assert_eq!(log.len(), SHIPPED_STAGES, "train.json has one report per stage");
+    for (k, report) in log.iter().enumerate() {
+        let stage = k + 1;
+        // Each run carried a wall-clock safety stop (`max_seconds`) that did not trigger; the
+        // `init` path is where the previous stage's weights lay on the training machine.
+        assert_eq!(report.train.init.is_some(), stage > 1, "stage {stage} starts from the previous one");
+        let recipe = TrainConfig { max_seconds: None, init: None, ..report.train.clone() };
+        assert_eq!(
+            Some(recipe),
+            TrainConfig::shipped_stage(stage),
+            "train.json stage {stage} = shipped_stage({stage})"
+        );
+        assert_eq!(report.steps_done, report.train.steps, "stage {stage} was not cut short");
+        assert_eq!(report.stats, file.stats, "stage {stage} fitted the same latent statistics");
+    }
+    let (first, last) = (&log[0].curve[0], log.last().unwrap().curve.last().unwrap());
     assert!(last.loss < 0.5 * first.loss, "the loss fell: {} -> {}", first.loss, last.loss);
+    let (a0, a1) = (log[0].curve.last().unwrap().action_mse, last.action_mse);
+    assert!(a1 < a0, "the continued stages lowered the action error: {a0} -> {a1}");
 }
 
 #[test]

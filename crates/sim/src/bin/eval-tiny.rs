@@ -18,6 +18,10 @@ use wamachine_sim::tiny::{TinyModel, TinyPolicy};
 use wamachine_sim::{evaluate, EpisodeSpec, OpenLoop, Split};
 use wamachine_stateful::{Mode, Profile};
 
+const USAGE: &str = "eval-tiny [--model DIR] [--modes native,stateful,no_tr,no_or,no_rr] [--baselines]
+          [--episodes N] [--first K] [--split train|heldout] [--profile FILE]
+          [--set KEY=VALUE]... [--seed S] [--no-compare] [--device cpu|cuda] [--json FILE]";
+
 fn mode(key: &str) -> Result<Mode> {
     Mode::ALL.into_iter().find(|m| m.key() == key).with_context(|| format!("unknown mode {key}"))
 }
@@ -31,6 +35,10 @@ fn main() -> Result<()> {
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
+            "--help" | "-h" => {
+                println!("{USAGE}");
+                return Ok(());
+            }
             "--baselines" => baselines = true,
             "--no-compare" => opts.compare_native = false,
             _ => {

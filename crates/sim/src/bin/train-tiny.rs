@@ -1,17 +1,25 @@
 //! Trains the tiny Cosmos-architecture model on the reacher task and writes
-//! `OUT/weights.safetensors`, `OUT/config.json` and `OUT/train.json` (recipe, loss curve).
+//! `OUT/weights.safetensors`, `OUT/config.json` and `OUT/train.json` (one report per stage:
+//! recipe, loss curve).
 //!
-//! `train-tiny --out DIR [--train JSON] [--tiny JSON] [--device cpu|cuda]`: the JSON objects
-//! override fields of `TrainConfig::shipped()` and `TinySpec::shipped()`; `cuda` needs the
-//! `cuda` feature.
+//! `train-tiny --out DIR [--stage K --init PREV] [--train JSON] [--tiny JSON] [--device cpu|cuda]`:
+//! stage `K` of the shipped recipe (`TrainConfig::shipped_stage`); stages after the first
+//! continue from `PREV/weights.safetensors` and append to `PREV/train.json`. The JSON objects
+//! override fields of the stage's recipe and of `TinySpec::shipped()`; `cuda` needs the `cuda`
+//! feature.
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use candle_core::Device;
 use wamachine_sim::tiny::policy::{weights_path, ModelFile};
-use wamachine_sim::tiny::{train, TinySpec, TrainConfig};
+use wamachine_sim::tiny::{read_train_log, train, TinySpec, TrainConfig, SHIPPED_STAGES};
 use wamachine_sim::TaskConfig;
+
+const USAGE: &str = "train-tiny --out DIR [--stage K --init PREV] [--train JSON] [--tiny JSON] [--device cpu|cuda]
+  --stage K:  stage K of the shipped recipe (1 = from the initialisation, the default)
+  --init PREV: the previous stage's output directory (its weights and train.json), for K > 1
+  --train / --tiny: JSON objects overriding fields of the stage's recipe / TinySpec::shipped()";
 
 fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Option<&str>) -> Result<T> {
     let mut v = serde_json::to_value(base)?;
@@ -27,11 +35,18 @@ fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Optio
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let (mut out, mut train_over, mut tiny_over, mut device) = (None, None, None, Device::Cpu);
+    let (mut stage, mut init) = (1usize, None::<PathBuf>);
     let mut it = args.iter();
     while let Some(a) = it.next() {
+        if a == "--help" || a == "-h" {
+            println!("{USAGE}");
+            return Ok(());
+        }
         let val = it.next().with_context(|| format!("{a} needs a value"))?;
         match a.as_str() {
             "--out" => out = Some(PathBuf::from(val)),
+            "--stage" => stage = val.parse().with_context(|| format!("--stage {val}: not a number"))?,
+            "--init" => init = Some(PathBuf::from(val)),
             "--train" => train_over = Some(val.clone()),
             "--tiny" => tiny_over = Some(val.clone()),
             "--device" => {
@@ -41,16 +56,27 @@ fn main() -> Result<()> {
                     other => bail!("unknown device {other}"),
                 }
             }
-            other => bail!("unknown argument {other}"),
+            other => bail!("unknown argument {other} (see --help)"),
         }
     }
     let out = out.context("--out DIR is required")?;
+    let recipe = TrainConfig::shipped_stage(stage)
+        .with_context(|| format!("--stage {stage}: the shipped recipe has stages 1..={SHIPPED_STAGES}"))?;
+    let mut log = match (&init, stage) {
+        (None, 1) => Vec::new(),
+        (Some(prev), k) if k > 1 => read_train_log(prev).map_err(|e| anyhow!("--init: {e}"))?,
+        (None, _) => bail!("--stage {stage} continues a previous stage: give its directory with --init"),
+        (Some(_), _) => bail!("--init is for stages after the first"),
+    };
     let task = TaskConfig::reacher();
-    let tc: TrainConfig = merge(TrainConfig::shipped(), train_over.as_deref())?;
+    let mut tc: TrainConfig = merge(recipe, train_over.as_deref())?;
+    if let Some(prev) = &init {
+        tc.init = Some(weights_path(prev).display().to_string());
+    }
     let tiny: TinySpec = merge(TinySpec::shipped(), tiny_over.as_deref())?;
     std::fs::create_dir_all(&out)?;
     eprintln!(
-        "train-tiny: {:?}, {} CPU threads, recipe {}",
+        "train-tiny: stage {stage}, {:?}, {} CPU threads, recipe {}",
         device,
         candle_core::utils::get_num_threads(),
         serde_json::to_string(&tc)?
@@ -66,13 +92,9 @@ fn main() -> Result<()> {
         out.join("config.json"),
         serde_json::to_string_pretty(&ModelFile { task, tiny, stats: report.stats.clone() })?,
     )?;
-    std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&report)?)?;
-    eprintln!(
-        "train-tiny: {} parameters, {} samples, {:.0} s -> {}",
-        report.parameters,
-        report.samples,
-        report.seconds,
-        out.display()
-    );
+    let (parameters, samples, seconds) = (report.parameters, report.samples, report.seconds);
+    log.push(report);
+    std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&log)?)?;
+    eprintln!("train-tiny: {parameters} parameters, {samples} samples, {seconds:.0} s -> {}", out.display());
     Ok(())
 }

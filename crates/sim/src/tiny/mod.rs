@@ -20,4 +20,4 @@ pub use latent::LatentCodec;
 pub use policy::TinyPolicy;
 pub use runtime::TinyModel;
 pub use spec::TinySpec;
-pub use train::{train, LossPoint, TrainConfig, TrainReport};
+pub use train::{read_train_log, train, LossPoint, TrainConfig, TrainReport, SHIPPED_STAGES};

@@ -64,9 +64,12 @@ pub struct TrainConfig {
     pub init: Option<String>,
 }
 
+/// Stages of the shipped recipe ([`TrainConfig::shipped_stage`]).
+pub const SHIPPED_STAGES: usize = 3;
+
 impl TrainConfig {
-    /// The recipe of the shipped checkpoint (`models/tiny/README.md`): sized to train in about
-    /// 35 minutes on 2 shared CPU cores (≈ 1.4 s per step at batch 16 there).
+    /// Stage 1 of the shipped recipe (`models/tiny/README.md`), from the initialisation: sized
+    /// to train in about 35 minutes on 2 shared CPU cores (≈ 1.4 s per step at batch 16 there).
     pub fn shipped() -> Self {
         Self {
             episodes: 3000,
@@ -86,6 +89,22 @@ impl TrainConfig {
             ema_decay: 0.999,
             max_seconds: None,
             init: None,
+        }
+    }
+
+    /// Stage `k` (1-based) of the shipped recipe. Stages 2 and 3 continue from the previous
+    /// stage's weights (`init`, set by the caller) with a fresh optimizer and batch order, batch
+    /// 32 and a lower peak learning rate each time: 3000 steps at 5e-4 → 2e-5, then 3000 steps
+    /// at 3e-4 → 1e-5 (≈ 0.6 s per step on one CPU thread).
+    pub fn shipped_stage(k: usize) -> Option<Self> {
+        let stage1 = Self::shipped();
+        let continued =
+            |steps, lr, min_lr, warmup, seed| Self { steps, batch: 32, lr, min_lr, warmup, seed, ..stage1.clone() };
+        match k {
+            1 => Some(stage1.clone()),
+            2 => Some(continued(3000, 5e-4, 2e-5, 100, 1)),
+            3 => Some(continued(3000, 3e-4, 1e-5, 50, 2)),
+            _ => None,
         }
     }
 
@@ -127,6 +146,15 @@ pub struct TrainReport {
     pub steps_done: usize,
     pub seconds: f64,
     pub threads: usize,
+}
+
+/// The training log of a checkpoint directory, `DIR/train.json`: one report per stage, oldest
+/// first (a continued stage appends its report to its `init` directory's log).
+pub fn read_train_log(dir: &std::path::Path) -> Result<Vec<TrainReport>, TrainError> {
+    let path = dir.join("train.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::Invalid(format!("{}: {e}", path.display())))?;
+    serde_json::from_str(&text)
+        .map_err(|e| TrainError::Invalid(format!("{}: not a list of training reports: {e}", path.display())))
 }
 
 /// A demonstration sample with 8-bit images (a quarter of the memory).
