@@ -104,38 +104,7 @@ pub trait VlmKeys {
     /// [`Self::keys`] with the same shapes. Every missing, mis-shaped and unexpected key is
     /// reported together, as the strict loader does for the denoiser's keys.
     fn check_checkpoint(&self, ckpt: &Checkpoint) -> std::result::Result<(), CheckpointError> {
-        let file = ckpt.file().to_string();
-        let expected = self.keys();
-        let mut problems = Vec::new();
-        let missing: Vec<String> = expected.keys().filter(|k| ckpt.info(k).is_none()).cloned().collect();
-        if !missing.is_empty() {
-            problems.push(CheckpointError::MissingKeys { file: file.clone(), keys: missing });
-        }
-        for (key, shape) in &expected {
-            if let Some(info) = ckpt.info(key) {
-                if &info.shape != shape {
-                    problems.push(CheckpointError::ShapeMismatch {
-                        file: file.clone(),
-                        key: key.clone(),
-                        expected: shape.clone(),
-                        found: info.shape.clone(),
-                    });
-                }
-            }
-        }
-        let unexpected: Vec<String> = ckpt
-            .keys()
-            .filter(|k| k.starts_with(VLM_PREFIX) && !expected.contains_key(*k))
-            .map(str::to_string)
-            .collect();
-        if !unexpected.is_empty() {
-            problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(CheckpointError::Mismatch { file, problems })
-        }
+        ckpt.check_keys(&self.keys(), |k| k.starts_with(VLM_PREFIX))
     }
 }
 

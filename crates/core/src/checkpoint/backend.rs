@@ -71,11 +71,7 @@ impl<'a> StrictBackend<'a> {
         if !unexpected.is_empty() {
             problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
         }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(CheckpointError::Mismatch { file, problems })
-        }
+        CheckpointError::all_of(file, problems)
     }
 
     /// Serves one request; `Err` only for failures that are not the checkpoint's fault.

@@ -155,6 +155,15 @@ pub enum CheckpointError {
 }
 
 impl CheckpointError {
+    /// `Ok` when `problems` is empty, else one [`Self::Mismatch`] of `file` listing them all.
+    pub fn all_of(file: String, problems: Vec<CheckpointError>) -> Result<(), Self> {
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(Self::Mismatch { file, problems })
+        }
+    }
+
     /// This error's message without the leading file name (used inside [`Self::Mismatch`]).
     fn detail(&self) -> String {
         let full = self.to_string();

@@ -204,6 +204,39 @@ impl Checkpoint {
         self.tensors.get(key).map(|e| &e.info)
     }
 
+    /// Accounts for the keys `in_scope` accepts without reading them: `Ok` if they are exactly
+    /// `expected` (key → shape), else one [`CheckpointError::Mismatch`] listing every missing
+    /// (sorted), mis-shaped and unexpected (sorted) key, as the strict builder reports the keys
+    /// it serves.
+    pub fn check_keys(
+        &self,
+        expected: &BTreeMap<String, Vec<usize>>,
+        in_scope: impl Fn(&str) -> bool,
+    ) -> Result<(), CheckpointError> {
+        let file = self.file().to_string();
+        let mut problems = Vec::new();
+        let missing: Vec<String> = expected.keys().filter(|k| self.info(k).is_none()).cloned().collect();
+        if !missing.is_empty() {
+            problems.push(CheckpointError::MissingKeys { file: file.clone(), keys: missing });
+        }
+        for (key, shape) in expected {
+            if let Some(info) = self.info(key).filter(|info| &info.shape != shape) {
+                problems.push(CheckpointError::ShapeMismatch {
+                    file: file.clone(),
+                    key: key.clone(),
+                    expected: shape.clone(),
+                    found: info.shape.clone(),
+                });
+            }
+        }
+        let unexpected: Vec<String> =
+            self.keys().filter(|k| in_scope(k) && !expected.contains_key(*k)).map(str::to_string).collect();
+        if !unexpected.is_empty() {
+            problems.push(CheckpointError::UnexpectedKeys { file: file.clone(), keys: unexpected });
+        }
+        CheckpointError::all_of(file, problems)
+    }
+
     /// File entries that are not served, with the rule that dropped each.
     pub fn skipped(&self) -> &[Skipped] {
         &self.skipped
