@@ -1,44 +1,15 @@
 //! `wamachine bench` end to end: the ablation JSON (exact CONVENTIONS field set) and the SVG.
 
-use std::collections::BTreeSet;
-use std::process::Command;
+mod common;
 
-fn wamachine(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr))
-}
-
-fn keys(v: &serde_json::Value) -> BTreeSet<String> {
-    v.as_object().expect("an object").keys().cloned().collect()
-}
-
-fn set(names: &[&str]) -> BTreeSet<String> {
-    names.iter().map(|s| s.to_string()).collect()
-}
-
-const MODE_FIELDS: [&str; 14] = [
-    "replans",
-    "gpu_ms_per_replan",
-    "gpu_ms_p50",
-    "gpu_ms_p95",
-    "o2a_ms",
-    "o2a_ms_p50",
-    "o2a_ms_p95",
-    "r_rr",
-    "skip_fraction",
-    "r_or",
-    "coverage",
-    "layer_evals_per_replan",
-    "action_rmse_vs_native",
-    "success_rate",
-];
+use common::{keys, set, wamachine, MODE_FIELDS};
 
 #[test]
 fn ablation_writes_the_conventions_json_and_the_plot() {
     let dir = tempfile::tempdir().unwrap();
     let json_path = dir.path().join("out.json");
     let svg_path = dir.path().join("out.svg");
-    let (ok, out) = wamachine(&[
+    let r = wamachine(&[
         "bench",
         "--model",
         "fastwam",
@@ -53,7 +24,8 @@ fn ablation_writes_the_conventions_json_and_the_plot() {
         "--plot",
         svg_path.to_str().unwrap(),
     ]);
-    assert!(ok, "{out}");
+    let out = r.output();
+    assert!(r.ok(), "{out}");
     let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
     assert_eq!(keys(&j), set(&["model", "size", "device", "dtype", "card", "modes"]));
     assert_eq!(
@@ -90,7 +62,7 @@ fn ablation_writes_the_conventions_json_and_the_plot() {
 
 #[test]
 fn json_to_stdout_with_overrides() {
-    let (ok, out) = wamachine(&[
+    let r = wamachine(&[
         "bench",
         "--model",
         "motus",
@@ -103,7 +75,8 @@ fn json_to_stdout_with_overrides() {
         "--json",
         "-",
     ]);
-    assert!(ok, "{out}");
+    let out = r.output();
+    assert!(r.ok(), "{out}");
     let start = out.find("{\n").expect("JSON on stdout");
     let end = out.rfind("\n}").expect("JSON end") + 2;
     let j: serde_json::Value = serde_json::from_str(&out[start..end]).unwrap();
@@ -115,7 +88,7 @@ fn json_to_stdout_with_overrides() {
 #[test]
 fn golden_checkpoint_with_its_config() {
     let root = env!("CARGO_MANIFEST_DIR");
-    let (ok, out) = wamachine(&[
+    let r = wamachine(&[
         "bench",
         "--model",
         "cosmos",
@@ -126,7 +99,8 @@ fn golden_checkpoint_with_its_config() {
         "--replans",
         "3",
     ]);
-    assert!(ok, "{out}");
+    let out = r.output();
+    assert!(r.ok(), "{out}");
     assert!(out.contains("size custom") && out.contains("checkpoint "), "{out}");
     assert!(out.contains("profile fitted to the model: branch.joint.split={ q = 1, s = 2, e = 3, L = 4 }"), "{out}");
 }

@@ -1,20 +1,14 @@
 //! `wamachine demo` end to end: one model, a few replans.
 
-use std::process::Command;
+mod common;
 
-fn wamachine(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use common::wamachine;
 
 #[test]
 fn demo_prints_the_native_and_stateful_table() {
-    let (ok, out, err) = wamachine(&["demo", "--model", "cosmos", "--replans", "5"]);
-    assert!(ok, "{out}{err}");
+    let r = wamachine(&["demo", "--model", "cosmos", "--replans", "5"]);
+    assert!(r.ok(), "{}", r.output());
+    let (out, err) = (&r.stdout, &r.stderr);
     for column in [
         "replans",
         "DiT ms/replan",

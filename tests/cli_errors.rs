@@ -1,19 +1,13 @@
 //! Bad invocations: one line on stderr naming what, where and what to do; non-zero exit.
 
-use std::process::Command;
+mod common;
 
-fn wamachine(args: &[&str]) -> (Option<i32>, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
-    (
-        out.status.code(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use common::wamachine;
 
 fn one_line_error(args: &[&str]) -> String {
-    let (code, _, err) = wamachine(args);
-    assert!(code.is_some_and(|c| c != 0), "{args:?} must fail: {err}");
+    let r = wamachine(args);
+    let err = &r.stderr;
+    assert!(r.code.is_some_and(|c| c != 0), "{args:?} must fail: {err}");
     assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
     assert!(err.starts_with("error: "), "{err}");
     err.trim_end().to_string()
@@ -75,13 +69,15 @@ fn bad_device_and_numbers() {
 
 #[test]
 fn help_is_complete() {
-    let (code, out, _) = wamachine(&["--help"]);
-    assert_eq!(code, Some(0));
+    let r = wamachine(&["--help"]);
+    assert_eq!(r.code, Some(0), "{}", r.output());
+    let out = &r.stdout;
     for cmd in ["demo", "bench", "inspect", "verify"] {
         assert!(out.lines().any(|l| l.trim_start().starts_with(cmd)), "{cmd} in --help:\n{out}");
     }
-    let (code, out, _) = wamachine(&["bench", "--help"]);
-    assert_eq!(code, Some(0));
+    let r = wamachine(&["bench", "--help"]);
+    assert_eq!(r.code, Some(0), "{}", r.output());
+    let out = &r.stdout;
     for flag in [
         "--model",
         "--size",
@@ -97,6 +93,6 @@ fn help_is_complete() {
     ] {
         assert!(out.contains(flag), "{flag} in bench --help:\n{out}");
     }
-    let (_, out, _) = wamachine(&["inspect", "--help"]);
+    let out = wamachine(&["inspect", "--help"]).stdout;
     assert!(out.contains("--checkpoint"), "{out}");
 }

@@ -1,23 +1,17 @@
 //! `wamachine eval` end to end on the shipped tiny trained model (models/tiny), a few episodes.
 
-use std::process::Command;
+mod common;
 
-fn wamachine(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use common::{keys, set, wamachine, MODE_FIELDS};
 
 #[test]
 fn eval_reports_success_and_the_bench_shape_per_mode() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("eval.json");
-    let (ok, out, err) =
+    let r =
         wamachine(&["eval", "--episodes", "2", "--mode", "stateful", "--baselines", "--json", json.to_str().unwrap()]);
-    assert!(ok, "{out}{err}");
+    assert!(r.ok(), "{}", r.output());
+    let out = &r.stdout;
     assert!(out.contains("native   success") && out.contains("stateful success"), "{out}");
     assert!(out.contains("baseline open-loop(tiny-cosmos)") && out.contains("baseline random"), "{out}");
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -30,22 +24,8 @@ fn eval_reports_success_and_the_bench_shape_per_mode() {
     let modes = v["modes"].as_object().unwrap();
     assert_eq!(modes.keys().map(String::as_str).collect::<Vec<_>>(), ["native", "stateful"]);
     for (key, m) in modes {
-        for field in [
-            "replans",
-            "gpu_ms_per_replan",
-            "gpu_ms_p50",
-            "gpu_ms_p95",
-            "o2a_ms",
-            "r_rr",
-            "skip_fraction",
-            "r_or",
-            "coverage",
-            "layer_evals_per_replan",
-            "action_rmse_vs_native",
-            "success_rate",
-        ] {
-            assert!(m.get(field).is_some(), "{key}.{field} missing: {m}");
-        }
+        // the bench shape: every CONVENTIONS field, nothing else
+        assert_eq!(keys(m), set(&MODE_FIELDS), "{key}: {m}");
         let s = m["success_rate"].as_f64().unwrap_or_else(|| panic!("{key}: success_rate is a number: {m}"));
         assert!((0.0..=1.0).contains(&s) && (s * 2.0).fract() == 0.0, "{key}: {s} is k/2");
         // an episode is at least 2 and at most 15 replans (120 steps / 8-action chunks)
@@ -68,7 +48,7 @@ fn eval_reports_success_and_the_bench_shape_per_mode() {
 
 #[test]
 fn eval_on_train_seeds_with_an_override_and_json_to_stdout() {
-    let (ok, out, err) = wamachine(&[
+    let r = wamachine(&[
         "eval",
         "--episodes",
         "1",
@@ -81,7 +61,8 @@ fn eval_on_train_seeds_with_an_override_and_json_to_stdout() {
         "--json",
         "-",
     ]);
-    assert!(ok, "{out}{err}");
+    assert!(r.ok(), "{}", r.output());
+    let out = &r.stdout;
     let start = out.find("{\n").expect("JSON on stdout");
     let v: serde_json::Value = serde_json::from_str(&out[start..]).unwrap();
     assert_eq!(v["split"], "train");
@@ -91,15 +72,18 @@ fn eval_on_train_seeds_with_an_override_and_json_to_stdout() {
 
 #[test]
 fn bad_eval_invocations_give_one_line_errors() {
-    let (ok, out, err) = wamachine(&["eval", "--episodes", "0"]);
-    assert!(!ok, "{out}");
+    let r = wamachine(&["eval", "--episodes", "0"]);
+    let err = &r.stderr;
+    assert!(!r.ok(), "{}", r.stdout);
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(err.contains("--episodes"), "{err}");
-    let (ok, _, err) = wamachine(&["eval", "--episodes", "1", "--model-dir", "/nonexistent/tiny"]);
-    assert!(!ok);
+    let r = wamachine(&["eval", "--episodes", "1", "--model-dir", "/nonexistent/tiny"]);
+    let err = &r.stderr;
+    assert!(!r.ok());
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(err.starts_with("error:") && err.contains("/nonexistent/tiny"), "{err}");
-    let (ok, _, err) = wamachine(&["eval", "--episodes", "1", "--set", "rr.nonsense=3"]);
-    assert!(!ok);
+    let r = wamachine(&["eval", "--episodes", "1", "--set", "rr.nonsense=3"]);
+    let err = &r.stderr;
+    assert!(!r.ok());
     assert!(err.contains("rr.nonsense"), "{err}");
 }

@@ -2,14 +2,12 @@
 //! is reported missing.
 
 use std::collections::HashMap;
-use std::process::Command;
+
+mod common;
+
+use common::wamachine;
 
 const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/");
-
-fn wamachine(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_wamachine")).args(args).output().expect("run wamachine");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr))
-}
 
 #[test]
 fn detects_every_golden_checkpoint() {
@@ -23,8 +21,9 @@ fn detects_every_golden_checkpoint() {
         ("vae21", "vae21/checkpoint.pth"),
         ("vae22", "vae22/checkpoint.pth"),
     ] {
-        let (ok, out) = wamachine(&["inspect", "--checkpoint", &format!("{GOLDEN}{file}"), "--no-keys"]);
-        assert!(ok, "{file}: {out}");
+        let r = wamachine(&["inspect", "--checkpoint", &format!("{GOLDEN}{file}"), "--no-keys"]);
+        let out = r.output();
+        assert!(r.ok(), "{file}: {out}");
         assert!(out.contains(&format!("match: {model} ")), "{file}: {out}");
         assert!(out.contains("exact key set"), "{file}: {out}");
         assert!(out.contains("tensors: ") && out.contains("dtypes: f32"), "{file}: {out}");
@@ -33,8 +32,9 @@ fn detects_every_golden_checkpoint() {
 
 #[test]
 fn lists_keys_shapes_and_dtypes() {
-    let (ok, out) = wamachine(&["inspect", "--checkpoint", &format!("{GOLDEN}cosmos/weights.safetensors")]);
-    assert!(ok, "{out}");
+    let r = wamachine(&["inspect", "--checkpoint", &format!("{GOLDEN}cosmos/weights.safetensors")]);
+    let out = r.output();
+    assert!(r.ok(), "{out}");
     let line = out.lines().find(|l| l.trim_start().starts_with("net.x_embedder.proj.1.weight")).expect("key listed");
     assert!(line.contains("f32") && line.contains("[128, 72]"), "{line}");
     assert!(out.contains("4 blocks"), "{out}");
@@ -51,8 +51,9 @@ fn a_dropped_key_is_reported_missing() {
     assert!(tensors.remove(dropped).is_some());
     let path = dir.path().join("dropped.safetensors");
     candle_core::safetensors::save(&tensors, &path).unwrap();
-    let (ok, out) = wamachine(&["inspect", "--checkpoint", path.to_str().unwrap(), "--no-keys"]);
-    assert!(!ok, "not an exact match: {out}");
+    let r = wamachine(&["inspect", "--checkpoint", path.to_str().unwrap(), "--no-keys"]);
+    let out = r.output();
+    assert!(!r.ok(), "not an exact match: {out}");
     assert!(out.contains("match: closest is fastwam"), "{out}");
     assert!(out.contains("1 missing, 0 unexpected"), "{out}");
     let missing = out.split("missing (1):").nth(1).expect("missing list");
