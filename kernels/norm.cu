@@ -198,7 +198,8 @@ __device__ __forceinline__ void qk_norm_rope_row(const T* __restrict__ x, T* __r
     tot += ss[hh];
   }
   float r_all = 0.f;
-  if (full_width) r_all = rsqrtf(block_sum(tot, red) / (float)(heads * d) + eps);
+  // every lane of a warp holds the warp's (already reduced) total: count it once
+  if (full_width) r_all = rsqrtf(block_sum(lane == 0 ? tot : 0.f, red) / (float)(heads * d) + eps);
   const uint32_t half = d / 2;
 #pragma unroll
   for (int hh = 0; hh < QK_MAX_HEADS_PER_WARP; ++hh) {

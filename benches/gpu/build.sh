@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
 # Build machine: builds the CUDA binaries (release, target-cuda, CUDA 13.0 toolchain) — the
-# `wamachine` CLI and the `gpu_profile` bench — and the driver-call interposer, and packs them
-# into .gpu/ with run.sh for the GPU machine. Run from the repo root: bash benches/gpu/build.sh
+# `wamachine` CLI, the `gpu_profile` bench and the tiny model's `train-tiny` — and the
+# driver-call interposer, and packs them into .gpu/ with run.sh and train.sh for the GPU machine. Run from the repo root: bash benches/gpu/build.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 . "${GPU_SHARED:-/work/shared/gpu}/env.sh"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target-cuda}"
 nice cargo build --release --features cuda --bin wamachine --bench gpu_profile
+# the sim crate's own `cuda` feature: candle's CUDA backend only (training needs backward, which
+# the shared crates' fused kernels do not have)
+nice cargo build --release -p wamachine-sim --features cuda --bin train-tiny
 bin=$(ls -t "$CARGO_TARGET_DIR"/release/deps/gpu_profile-* | grep -v '\.d$' | head -1)
 rm -rf /tmp/wam-pack && mkdir -p /tmp/wam-pack
 cp "$bin" /tmp/wam-pack/gpu_profile
 cp "$CARGO_TARGET_DIR/release/wamachine" /tmp/wam-pack/wamachine
+cp "$CARGO_TARGET_DIR/release/train-tiny" /tmp/wam-pack/train-tiny
 gcc -O2 -Wall -shared -fPIC -o /tmp/wam-pack/libcopycount.so benches/gpu/copycount.c -ldl
 # xz, not pack-gpu.sh's gzip: two CUDA binaries gzipped (30 MB) + the tracked tree (41 MB, most of
 # it tests/golden) exceed what a `run` call carries (64 MiB); xz halves the binaries. unpack.sh
@@ -34,7 +38,7 @@ for n in os.listdir(here):
 PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
-cp benches/gpu/run.sh .gpu/run.sh
+cp benches/gpu/run.sh benches/gpu/train.sh .gpu/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
 du -sh .gpu

@@ -2,7 +2,8 @@
 # GPU machine: the whole issue-9 table in one `run` call (ship `.gpu/` with `carry: [".gpu"]`):
 #   RUN_BUDGET=570 bash .gpu/run.sh [sections...]
 # Sections (default: all, in this order):
-#   kernels        fused kernels vs their CPU references (gpu_profile kernels)
+#   kernels        fused kernels vs their CPU references (gpu_profile kernels); a kernel family
+#                  whose check fails stays off (WAMACHINE_FUSED) in every later section
 #   guard          accuracy guard: bf16 GPU vs f32 CPU on the small golden configs
 #   o2a            O2A breakdown: VAE encode/decode per model, Motus's Qwen3-VL pass (full size)
 #   bench_<m>      wamachine bench --size full --device cuda --dtype bf16 --mode ablation
@@ -37,7 +38,7 @@ declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60 [concurrent]=40
                  [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
-all="guard bench_cosmos bench_fastwam bench_motus o2a natural_cosmos natural_fastwam natural_motus nocache_cosmos kernels nocache_fastwam nocache_motus concurrent profile"
+all="kernels guard bench_cosmos bench_fastwam bench_motus o2a natural_cosmos natural_fastwam natural_motus nocache_cosmos nocache_fastwam nocache_motus concurrent profile"
 sections="${*:-$all}"
 skipped=""
 bench() { # name, args...  (interposer preloaded; repeated without it on failure)
@@ -59,7 +60,11 @@ for s in $sections; do
   if [ "${EST[$s]:-60}" -gt "$left" ]; then echo "== skip $s (estimate ${EST[$s]:-60} s > $left s left)"; skipped="$skipped $s"; continue; fi
   t0=$(date +%s); echo "== section $s ($(date -u +%T), $left s left)"
   case "$s" in
-    kernels) timeout 120 "$BIN/gpu_profile" kernels --json "$RES/kernels.json" > "$RES/kernels.txt" 2>&1; rc=$?; tail -40 "$RES/kernels.txt" ;;
+    kernels) timeout 120 "$BIN/gpu_profile" kernels --json "$RES/kernels.json" > "$RES/kernels.txt" 2>&1; rc=$?; tail -40 "$RES/kernels.txt"
+      on=$(python3 -c "import json; j=json.load(open('$RES/kernels.json')); off=set(j['kernels_disabled']); print(','.join(k for k in ['attention','softmax','layer_norm','rms_norm','modulate','gated_add','bias_act','rope'] if k not in off))" 2>/dev/null)
+      if [ -n "$on" ] && [ "$on" != "attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope" ]; then
+        export WAMACHINE_FUSED="$on"; echo "  a kernel check failed: later sections run with WAMACHINE_FUSED=$on"
+      fi ;;
     guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;
     o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
     profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;

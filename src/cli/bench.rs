@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use wamachine_core::nn::fused;
 use wamachine_stateful::Mode;
 
 use super::report;
@@ -115,6 +116,9 @@ pub struct BenchArgs {
 
 pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let device = wamachine_core::device::parse(&args.device).context("--device")?;
+    // WAMACHINE_FUSED: which fused CUDA kernel families run (the GPU script turns off a family
+    // whose correctness check failed on the card)
+    fused::configure_from_env().map_err(anyhow::Error::msg)?;
     if args.replans == 0 {
         anyhow::bail!("--replans must be at least 1");
     }
@@ -152,6 +156,10 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         args.dtype.as_str(),
         super::clock::describe(&device)
     );
+    if device.is_cuda() && fused::enabled().len() < fused::Kernel::ALL.len() {
+        let on: Vec<&str> = fused::enabled().iter().map(|k| k.name()).collect();
+        println!("  fused kernels on (WAMACHINE_FUSED): [{}]", on.join(", "));
+    }
     for note in model.notes() {
         println!("  {note}");
     }
