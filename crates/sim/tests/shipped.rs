@@ -11,14 +11,15 @@ const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny");
 
 /// Held-out episodes of the closed-loop check (fixed seeds; goals cycle red, green, blue).
 const EPISODES: u64 = 12;
-/// Lowest native successes accepted on them (README "Tests": 5/12 measured at release).
-const MIN_SUCCESSES: usize = 3;
+/// Lowest native successes accepted on them (README "Tests": 12/12 measured at release, 5/12
+/// after stage 3).
+const MIN_SUCCESSES: usize = 10;
 /// Held-out episodes whose expert chunks the imitation check compares with.
 const IMITATION_EPISODES: u64 = 6;
 /// Highest accepted mean squared error of the sampled chunk against the expert's (README
-/// "Tests": 0.097 measured at release, 0.194 after stage 1 alone; always predicting zero
-/// scores 0.326).
-const MAX_ACTION_MSE: f64 = 0.15;
+/// "Tests": 0.034 measured at release, 0.097 after stage 3, 0.194 after stage 1; always
+/// predicting zero scores 0.326).
+const MAX_ACTION_MSE: f64 = 0.06;
 
 #[test]
 fn shipped_checkpoint_is_the_documented_recipe() {

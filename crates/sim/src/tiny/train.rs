@@ -65,7 +65,7 @@ pub struct TrainConfig {
 }
 
 /// Stages of the shipped recipe ([`TrainConfig::shipped_stage`]).
-pub const SHIPPED_STAGES: usize = 3;
+pub const SHIPPED_STAGES: usize = 5;
 
 impl TrainConfig {
     /// Stage 1 of the shipped recipe (`models/tiny/README.md`), from the initialisation: sized
@@ -95,7 +95,11 @@ impl TrainConfig {
     /// Stage `k` (1-based) of the shipped recipe. Stages 2 and 3 continue from the previous
     /// stage's weights (`init`, set by the caller) with a fresh optimizer and batch order, batch
     /// 32 and a lower peak learning rate each time: 3000 steps at 5e-4 → 2e-5, then 3000 steps
-    /// at 3e-4 → 1e-5 (≈ 0.6 s per step on one CPU thread).
+    /// at 3e-4 → 1e-5 (≈ 0.6 s per step on one CPU thread). Stages 4 and 5 draw from
+    /// demonstrations of 20,000 train-split episodes (the first 3000 are stage 1–3's, so the
+    /// latent statistics are unchanged): stage 4 ran on an H100 (`--device cuda`, 0.15 s per
+    /// step), 2000 steps at batch 128, 3e-4 → 1e-5; stage 5 on the CPU again, 3000 steps at
+    /// batch 32, 1.5e-4 → 5e-6.
     pub fn shipped_stage(k: usize) -> Option<Self> {
         let stage1 = Self::shipped();
         let continued =
@@ -104,6 +108,8 @@ impl TrainConfig {
             1 => Some(stage1.clone()),
             2 => Some(continued(3000, 5e-4, 2e-5, 100, 1)),
             3 => Some(continued(3000, 3e-4, 1e-5, 50, 2)),
+            4 => Some(Self { episodes: 20_000, batch: 128, ..continued(2000, 3e-4, 1e-5, 200, 3) }),
+            5 => Some(Self { episodes: 20_000, ..continued(3000, 1.5e-4, 5e-6, 100, 4) }),
             _ => None,
         }
     }
@@ -146,6 +152,13 @@ pub struct TrainReport {
     pub steps_done: usize,
     pub seconds: f64,
     pub threads: usize,
+    /// Where it trained (`cpu`, `cuda:0`); stages 1–3 predate the field and ran on the CPU.
+    #[serde(default = "cpu_device")]
+    pub device: String,
+}
+
+fn cpu_device() -> String {
+    "cpu".into()
 }
 
 /// The training log of a checkpoint directory, `DIR/train.json`: one report per stage, oldest
@@ -461,6 +474,11 @@ pub fn train(
         steps_done,
         seconds: started.elapsed().as_secs_f64(),
         threads: candle_core::utils::get_num_threads(),
+        device: match device.location() {
+            candle_core::DeviceLocation::Cpu => "cpu".into(),
+            candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+            candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+        },
     };
     Ok((model, report))
 }
