@@ -151,7 +151,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     }
     println!(
         "  device {} ({}), dtype {}; DiT time = {}",
-        report::device_name(&device),
+        wamachine_core::device::name(&device),
         report::card(&device),
         args.dtype.as_str(),
         super::clock::describe(&device)
@@ -233,7 +233,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         let title = format!(
             "{} ({size_label}, {}, {}) — per-replan DiT time and O2A latency",
             args.model,
-            report::device_name(&device),
+            wamachine_core::device::name(&device),
             args.dtype.as_str()
         );
         super::plot::draw(path, &title, &runs)?;

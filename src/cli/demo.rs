@@ -144,7 +144,7 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
     );
     println!(
         "  device {} ({}); DiT time = {}",
-        report::device_name(&device),
+        wamachine_core::device::name(&device),
         report::card(&device),
         super::clock::describe(&device)
     );

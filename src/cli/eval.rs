@@ -137,7 +137,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
         args.first,
         args.first + args.episodes,
         args.seed,
-        report::device_name(&device),
+        wamachine_core::device::name(&device),
         report::card(&device),
         super::clock::describe(&device)
     );

@@ -13,17 +13,11 @@ pub fn bench_json(model: &str, size: &str, device: &Device, dtype: &str, runs: &
     json!({
         "model": model,
         "size": size,
-        "device": device_name(device),
+        "device": wamachine_core::device::name(device),
         "dtype": dtype,
         "card": card(device),
         "modes": modes,
     })
-}
-
-/// `cpu` or `cuda:N`.
-pub fn device_name(device: &Device) -> String {
-    let described = wamachine_core::device::describe(device);
-    described.split(' ').next().unwrap_or("cpu").to_string()
 }
 
 /// The hardware: the GPU's name, or the CPU model with its thread count.
@@ -213,7 +207,7 @@ pub fn paths_line(run: &ModeRun) -> String {
 pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Value>]) -> Value {
     let modes: Map<String, Value> =
         runs.iter().zip(gpu).map(|(r, g)| (r.mode.key().to_string(), g.clone().unwrap_or(Value::Null))).collect();
-    json!({ "model": model, "device": device_name(device), "card": card(device), "modes": modes })
+    json!({ "model": model, "device": wamachine_core::device::name(device), "card": card(device), "modes": modes })
 }
 
 /// One line per mode with its GPU facts (nothing on the CPU).

@@ -3,7 +3,7 @@
 //! A binary built without the `cuda` feature answers `cuda` with a one-line error; a CUDA build
 //! needs the NVIDIA driver to start at all (dynamic linking, no CPU fallback in the binary).
 
-use candle_core::Device;
+use candle_core::{Device, DeviceLocation};
 
 /// A device string that could not be turned into a device.
 #[derive(Debug, thiserror::Error)]
@@ -70,17 +70,24 @@ pub fn cuda_built() -> bool {
     cfg!(feature = "cuda")
 }
 
+/// The device as a device string: `cpu` or `cuda:N` (what [`parse`] reads back).
+pub fn name(device: &Device) -> String {
+    match device.location() {
+        DeviceLocation::Cpu => "cpu".to_string(),
+        DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+    }
+}
+
 /// A short human-readable name: `cpu`, or `cuda:N (NVIDIA H100 80GB HBM3)`.
 pub fn describe(device: &Device) -> String {
     match device {
-        Device::Cpu => "cpu".to_string(),
         #[cfg(feature = "cuda")]
         Device::Cuda(d) => {
-            let ctx = d.cuda_stream().context().clone();
-            let name = ctx.name().unwrap_or_else(|_| "unknown GPU".into());
-            format!("cuda:{} ({name})", ctx.ordinal())
+            let gpu = d.cuda_stream().context().name().unwrap_or_else(|_| "unknown GPU".into());
+            format!("{} ({gpu})", name(device))
         }
-        other => format!("{:?}", other.location()),
+        _ => name(device),
     }
 }
 
@@ -97,6 +104,8 @@ mod tests {
             assert!(matches!(DeviceSpec::parse(bad), Err(DeviceError::Unknown(_))), "{bad}");
         }
         assert!(matches!(parse("cpu"), Ok(Device::Cpu)));
+        assert_eq!(name(&Device::Cpu), "cpu");
+        assert_eq!(describe(&Device::Cpu), "cpu");
     }
 
     #[cfg(not(feature = "cuda"))]

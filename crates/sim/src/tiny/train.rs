@@ -474,11 +474,7 @@ pub fn train(
         steps_done,
         seconds: started.elapsed().as_secs_f64(),
         threads: candle_core::utils::get_num_threads(),
-        device: match device.location() {
-            candle_core::DeviceLocation::Cpu => "cpu".into(),
-            candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
-            candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
-        },
+        device: wamachine_core::device::name(device),
     };
     Ok((model, report))
 }
