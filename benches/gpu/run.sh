@@ -61,8 +61,9 @@ for s in $sections; do
   t0=$(date +%s); echo "== section $s ($(date -u +%T), $left s left)"
   case "$s" in
     kernels) timeout 120 "$BIN/gpu_profile" kernels --json "$RES/kernels.json" > "$RES/kernels.txt" 2>&1; rc=$?; tail -40 "$RES/kernels.txt"
-      on=$(python3 -c "import json; j=json.load(open('$RES/kernels.json')); off=set(j['kernels_disabled']); print(','.join(k for k in ['attention','softmax','layer_norm','rms_norm','modulate','gated_add','bias_act','rope'] if k not in off))" 2>/dev/null)
-      if [ -n "$on" ] && [ "$on" != "attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope" ]; then
+      # the families the checks covered, less those that failed (set only when one failed)
+      on=$(python3 -c "import json; j=json.load(open('$RES/kernels.json')); off=set(j['kernels_disabled']); on=sorted({k for c in j['kernels'] for k in c.get('kernels', [])} - off); print(','.join(on) if off else '')" 2>/dev/null)
+      if [ -n "$on" ]; then
         export WAMACHINE_FUSED="$on"; echo "  a kernel check failed: later sections run with WAMACHINE_FUSED=$on"
       fi ;;
     guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;

@@ -116,9 +116,6 @@ pub struct BenchArgs {
 
 pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let device = wamachine_core::device::parse(&args.device).context("--device")?;
-    // WAMACHINE_FUSED: which fused CUDA kernel families run (the GPU script turns off a family
-    // whose correctness check failed on the card)
-    fused::configure_from_env().map_err(anyhow::Error::msg)?;
     if args.replans == 0 {
         anyhow::bail!("--replans must be at least 1");
     }

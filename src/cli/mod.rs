@@ -98,6 +98,9 @@ impl VerifyTarget {
 
 /// Runs a parsed command; `Ok(code)` is the process exit status.
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    // WAMACHINE_FUSED: which fused CUDA kernel families run, for every command (the GPU script
+    // turns off a family whose correctness check failed on the card)
+    wamachine_core::nn::fused::configure_from_env().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
