@@ -45,9 +45,27 @@ pub struct ParamCache {
     _guard: Box<dyn std::any::Any>,
 }
 
+thread_local! {
+    /// Live [`ParamCache`] guards of this thread (candle keeps its own count private).
+    static PARAM_CACHE_DEPTH: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
 /// Turns the small-upload cache on for this thread until the returned guard is dropped.
 pub fn param_cache(device: &Device) -> Result<ParamCache> {
-    Ok(ParamCache { _guard: Box::new(cuda_device(device)?.enable_cuda_graph_htod_cache()) })
+    let guard = Box::new(cuda_device(device)?.enable_cuda_graph_htod_cache());
+    PARAM_CACHE_DEPTH.with(|d| d.set(d.get() + 1));
+    Ok(ParamCache { _guard: guard })
+}
+
+impl Drop for ParamCache {
+    fn drop(&mut self) {
+        PARAM_CACHE_DEPTH.with(|d| d.set(d.get().saturating_sub(1)));
+    }
+}
+
+/// Whether a [`ParamCache`] is alive on this thread.
+pub fn param_cache_active() -> bool {
+    PARAM_CACHE_DEPTH.with(|d| d.get() > 0)
 }
 
 // ------------------------------------------------------------------ DiT clock

@@ -91,6 +91,45 @@ pub fn describe(device: &Device) -> String {
     }
 }
 
+/// The per-thread GPU settings a worker thread takes over from the thread that starts it:
+/// candle's small-upload cache ([`crate::cuda::param_cache`]) is per thread, so GPU work moved
+/// to a worker would otherwise go back to a pageable, stream-draining upload per strided op.
+/// Read with [`ThreadSettings::current`] on the parent, applied with [`ThreadSettings::enter`]
+/// on the worker. On the CPU (or without the `cuda` feature) there is nothing to take over.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ThreadSettings {
+    upload_cache: bool,
+}
+
+/// The settings applied to a worker thread, undone when dropped.
+pub struct ThreadScope {
+    #[cfg(feature = "cuda")]
+    _upload_cache: Option<crate::cuda::ParamCache>,
+}
+
+impl ThreadSettings {
+    /// The calling thread's settings.
+    pub fn current() -> Self {
+        #[cfg(feature = "cuda")]
+        return Self { upload_cache: crate::cuda::param_cache_active() };
+        #[cfg(not(feature = "cuda"))]
+        Self::default()
+    }
+
+    /// Applies the settings to the calling thread for work on `device` (a no-op on the CPU).
+    pub fn enter(self, device: &Device) -> ThreadScope {
+        #[cfg(feature = "cuda")]
+        return ThreadScope {
+            _upload_cache: if self.upload_cache { crate::cuda::param_cache(device).ok() } else { None },
+        };
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = (self, device);
+            ThreadScope {}
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

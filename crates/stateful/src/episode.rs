@@ -3,7 +3,10 @@
 //! ([`Execution::Synchronous`]) or on a worker thread that owns the engine and the model
 //! ([`Execution::Concurrent`]), while the caller executes the actions. The control thread never
 //! waits for the worker except to collect a replan's result (a prefix still running when the
-//! observation arrives delays that result, and the delay is part of O2A).
+//! observation arrives delays that result, and the delay is part of O2A). On a CUDA device the
+//! worker's GPU work goes to the worker thread's own per-thread default stream (candle's device
+//! handle is `CU_STREAM_PER_THREAD`), apart from the control thread's, and the worker takes
+//! over the control thread's per-thread settings ([`ThreadSettings`]: the small-upload cache).
 //!
 //! Both modes run exactly the same computations in the same order, so their actions and traces
 //! are identical; only the O2A latencies differ. With `compare_native` the driver also computes
@@ -13,6 +16,8 @@
 use std::sync::mpsc;
 use std::thread;
 use std::time::Instant;
+
+use wamachine_core::device::ThreadSettings;
 
 use crate::engine::{ActionChunk, Engine};
 use crate::error::{EngineError, Result};
@@ -203,9 +208,15 @@ impl<M: WamModel> Episode<M> {
             Execution::Concurrent => {
                 let (commands, command_rx) = mpsc::channel();
                 let (reply_tx, replies) = mpsc::channel();
+                // the worker runs the GPU work the way this thread would (its upload cache)
+                let settings = ThreadSettings::current();
+                let device = core.engine.model().spec().device.clone();
                 let worker = thread::Builder::new()
                     .name(format!("wamachine-episode-{}", config.episode))
-                    .spawn(move || worker(core, command_rx, reply_tx))
+                    .spawn(move || {
+                        let _scope = settings.enter(&device);
+                        worker(core, command_rx, reply_tx)
+                    })
                     .map_err(|e| EngineError::Worker(format!("cannot start: {e}")))?;
                 Inner::Concurrent { commands, replies, worker }
             }
