@@ -114,6 +114,7 @@ fn benches(c: &mut Criterion) {
             checkpoint: None,
             config: None,
             seed: 195,
+            cuda_graphs: false,
         };
         let model = build(&opts).unwrap();
         wamachine::with_model!(model, b => bench_model(c, id.as_str(), b.policy, &b.profile));

@@ -43,6 +43,7 @@ mod gpu {
     use candle_nn::{Init, VarBuilder};
     use serde_json::{json, Value};
     use wamachine_core::cuda::{self, EventClock, GraphStep};
+    use wamachine_core::graphs::{BlockGraphs, GraphInput};
     use wamachine_core::nn::fused::{self, Kernel};
     use wamachine_core::profile::{self, OpTimes};
     use wamachine_core::{Hidden, SplitDit};
@@ -1078,6 +1079,42 @@ mod gpu {
         wamachine_core::golden::Golden::open(format!("{dir}/{id}")).with_context(|| format!("golden {dir}/{id}"))
     }
 
+    /// CUDA-graph replay ([`BlockGraphs`]) against eager blocks on the same GPU inputs: each
+    /// case is `(input, condition)`; odd cases run the blocks as two graphs (a split at L/2),
+    /// and the cases switch condition, so the rebinding of step and condition is exercised.
+    /// Returns the largest relative error of any stream over the cases.
+    fn graph_vs_eager<D>(dit: &D, cases: &[(&D::Input, &D::Condition)]) -> Result<f64>
+    where
+        D: SplitDit,
+        D::Context: GraphInput,
+        D::Condition: GraphInput,
+    {
+        let dev = match cases.first() {
+            Some((_, c)) => c.tensors().first().map(|t| t.device().clone()).context("an empty condition")?,
+            None => bail!("no cases"),
+        };
+        let graphs = BlockGraphs::new(&dev);
+        let n = dit.num_layers();
+        let run = |h: &Hidden, l: std::ops::Range<usize>, s: &D::Context, c: &D::Condition| {
+            graphs.run(h, l, s, c, |h, l, s, c| dit.blocks(h, l, s, c))
+        };
+        let mut worst: f64 = 0.0;
+        for (i, (input, cond)) in cases.iter().enumerate() {
+            let (h, step) = dit.embed(input, cond)?;
+            let eager = dit.blocks(h.clone(), 0..n, &step, cond)?;
+            let replay = if i % 2 == 0 {
+                run(&h, 0..n, &step, cond)?
+            } else {
+                let mid = run(&h, 0..n / 2, &step, cond)?;
+                run(&mid, n / 2..n, &step, cond)?
+            };
+            for ((_, e), (_, r)) in eager.iter().zip(replay.iter()) {
+                worst = worst.max(rel_err(r, e)?.0);
+            }
+        }
+        Ok(worst)
+    }
+
     fn guard_cosmos(dev: &Device, dir: &str) -> Result<Value> {
         use wamachine_cosmos::denoiser::Denoiser;
         use wamachine_cosmos::net::DitInput;
@@ -1146,6 +1183,27 @@ mod gpu {
         errs("video forward", &vg, &vc, &mut out)?;
         errs("replan video latent", &rvg, &rvc, &mut out)?;
         errs("replan actions", &rag, &rac, &mut out)?;
+        // CUDA graphs vs eager, bf16 GPU: two conditions (the second from a scaled context)
+        let m = FastWam::load(&cfg, checkpoint_file(&g), DType::BF16, dev)?;
+        let ctx_a =
+            m.context(&g.tensor("in.context_text")?.to_device(dev)?, &g.tensor("in.proprio")?.to_device(dev)?)?;
+        let ctx_b = (&ctx_a * 0.5)?;
+        let latent = (s.latent_frames, s.latent_height, s.latent_width);
+        let (va, vb) = (m.video_condition(&ctx_a, latent)?, m.video_condition(&ctx_b, latent)?);
+        let vn = vnoise.to_device(dev)?;
+        let (i1, i2) = (StepInput { latent: vn.clone(), t: 882.3529 }, StepInput { latent: (&vn * 0.7)?, t: 555.5 });
+        let e = graph_vs_eager(m.video(), &[(&i1, &va), (&i2, &vb), (&i1, &va), (&i2, &va)])?;
+        println!("  {:<40} rel {e:.3e}", "video blocks, CUDA graphs vs eager");
+        out.insert("video blocks graph vs eager.rel".into(), e);
+        let (aa, ab) = (
+            m.action_condition(&ctx_a, m.prefill(&vn, &va)?)?,
+            m.action_condition(&ctx_b, m.prefill(&(&vn * 0.7)?, &vb)?)?,
+        );
+        let an = anoise.to_device(dev)?;
+        let (j1, j2) = (StepInput { latent: an.clone(), t: 882.3529 }, StepInput { latent: (&an * 0.7)?, t: 555.5 });
+        let e = graph_vs_eager(m.action(), &[(&j1, &aa), (&j2, &ab), (&j1, &aa), (&j2, &aa)])?;
+        println!("  {:<40} rel {e:.3e}", "action blocks, CUDA graphs vs eager");
+        out.insert("action blocks graph vs eager.rel".into(), e);
         Ok(serde_json::to_value(out)?)
     }
 
@@ -1184,6 +1242,27 @@ mod gpu {
         errs("joint forward video velocity", &vg, &vc, &mut out)?;
         errs("joint forward action velocity", &ag, &ac, &mut out)?;
         errs("10-step inference actions", &rg, &rc, &mut out)?;
+        // CUDA graphs vs eager, bf16 GPU: two conditions (the second from scaled VLM features)
+        let m = load(&cfg, &path, DType::BF16, dev)?;
+        let t = |n: &str| -> Result<Tensor> { Ok(g.tensor(n)?.to_device(dev)?) };
+        let text = Arc::new(m.text_context(&t("in.t5_emb")?)?);
+        let video = t("in.video_latent")?;
+        let frames = video.dim(2)?;
+        let cond = |vlm: Tensor| -> Result<wamachine_motus::Condition> {
+            Ok(m.condition(&VlmFeatures::new(vlm)?, text.clone(), &t("in.state")?, &t("in.cond_latent")?, frames)?)
+        };
+        let (ca, cb) = (cond(t("vlm.last_hidden")?)?, cond((t("vlm.last_hidden")? * 0.5)?)?);
+        let tt = f64::from(g.tensor("in.t_scaled")?.flatten_all()?.to_vec1::<f32>()?[0]);
+        let i1 = MotusInput { video: video.clone(), action: t("in.action_latent")?, t_video: tt, t_action: tt };
+        let i2 = MotusInput {
+            video: (&video * 0.7)?,
+            action: (t("in.action_latent")? * 0.7)?,
+            t_video: tt * 0.5,
+            t_action: tt * 0.5,
+        };
+        let e = graph_vs_eager(&m, &[(&i1, &ca), (&i2, &cb), (&i1, &ca), (&i2, &ca)])?;
+        println!("  {:<40} rel {e:.3e}", "joint groups, CUDA graphs vs eager");
+        out.insert("groups graph vs eager.rel".into(), e);
         Ok(serde_json::to_value(out)?)
     }
 

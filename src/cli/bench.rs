@@ -109,6 +109,10 @@ pub struct BenchArgs {
     /// Skip the untimed native reference replans (then action_rmse_vs_native is null).
     #[arg(long)]
     pub no_compare: bool,
+    /// On a GPU, run the block segments eagerly instead of replaying them as CUDA graphs
+    /// (Fast-WAM, Motus).
+    #[arg(long)]
+    pub no_cuda_graphs: bool,
     /// Untimed native replans before measuring (warm-up).
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
@@ -130,6 +134,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         checkpoint: args.checkpoint.clone(),
         config: args.config.clone(),
         seed: args.seed,
+        cuda_graphs: !args.no_cuda_graphs,
     };
     let mut model = build(&opts)?;
     for set in &args.sets {

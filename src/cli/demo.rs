@@ -65,6 +65,7 @@ fn default_model(id: ModelId, device: &candle_core::Device, seed: u64) -> Result
         checkpoint: None,
         config: None,
         seed,
+        cuda_graphs: true,
     };
     zoo::build(&opts)
 }

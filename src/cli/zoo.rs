@@ -140,6 +140,9 @@ pub struct BuildOptions {
     pub config: Option<PathBuf>,
     /// Seed of the random weights and of the episode's fixed inputs (instruction embedding).
     pub seed: u64,
+    /// On a CUDA device, replay the block segments of the models that support it as CUDA
+    /// graphs (Fast-WAM, Motus; Cosmos's device-bound blocks gain ~6 %, and stay eager).
+    pub cuda_graphs: bool,
 }
 
 /// Where the weights came from.
@@ -378,9 +381,12 @@ fn fastwam(opts: &BuildOptions, weights: Weights) -> Result<Built<FastWamPolicy>
     };
     let text = noise(opts.seed, 2, &[1, cfg.sizes.text_len, cfg.video.text_dim], &opts.device)?;
     let side = if opts.size == Size::Full { 224 } else { 32 };
-    let policy = FastWamPolicy::new(model, text, [3, side, side]);
-    let (profile, notes) =
+    let policy = FastWamPolicy::new(model, text, [3, side, side]).with_cuda_graphs(opts.cuda_graphs);
+    let (profile, mut notes) =
         fit_profile(ModelId::Fastwam, base_profile(ModelId::Fastwam), policy.spec(), &Extra::fastwam(&cfg))?;
+    if policy.cuda_graphs() {
+        notes.push("CUDA graphs: every block segment of both experts, captured at its first call".into());
+    }
     let params = meta.param_count();
     let label = format!(
         "video D{}-L{}, action D{}-L{} ({})",
@@ -438,8 +444,11 @@ fn motus(opts: &BuildOptions, weights: Weights) -> Result<Built<MotusPolicy>> {
     let t5 = noise(opts.seed, 3, &[1, t5_tokens.min(cfg.video.text_len), cfg.video.text_dim], &opts.device)?
         .to_dtype(opts.dtype)?;
     let text = Arc::new(model.text_context(&t5).context("motus text context")?);
-    let policy = MotusPolicy::new(model, text, video, vlm_tokens, image);
-    let (profile, notes) = fit_profile(ModelId::Motus, base_profile(ModelId::Motus), policy.spec(), &Extra::None)?;
+    let policy = MotusPolicy::new(model, text, video, vlm_tokens, image).with_cuda_graphs(opts.cuda_graphs);
+    let (profile, mut notes) = fit_profile(ModelId::Motus, base_profile(ModelId::Motus), policy.spec(), &Extra::None)?;
+    if policy.cuda_graphs() {
+        notes.push("CUDA graphs: every segment of coupled groups, captured at its first call".into());
+    }
     let params = meta.param_count();
     let label = format!(
         "video D{} / action D{} / und D{}, {} groups ({})",

@@ -303,7 +303,8 @@ pub fn copy_into(dst: &Tensor, src: &Tensor) -> Result<()> {
     if dst.rank() == 0 {
         return dst.reshape(1)?.slice_set(&src.reshape(1)?, 0, 0);
     }
-    dst.slice_set(&src.to_dtype(dst.dtype())?, 0, 0)
+    // slice_set reads a contiguous source: strided views (split heads, narrows) go through a copy
+    dst.slice_set(&src.to_dtype(dst.dtype())?.contiguous()?, 0, 0)
 }
 
 // ------------------------------------------------------------------ driver-call counters

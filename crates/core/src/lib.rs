@@ -8,13 +8,16 @@
 //! - [`golden`]: comparison of computed tensors with the official-code golden vectors;
 //!   [`json`]: typed config reads whose errors name the field.
 //! - [`device`]: `cpu` / `cuda[:N]` device selection; [`profile`]: op-level GPU time breakdown;
-//!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture.
+//!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture; `graphs`
+//!   (feature `cuda`): a branch's layer segments replayed as CUDA graphs.
 pub mod checkpoint;
 #[cfg(feature = "cuda")]
 pub mod cuda;
 pub mod device;
 pub mod dit;
 pub mod golden;
+#[cfg(feature = "cuda")]
+pub mod graphs;
 pub mod hidden;
 pub mod json;
 pub mod nn;

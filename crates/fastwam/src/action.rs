@@ -7,6 +7,8 @@ use std::ops::Range;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::{Activation, KvCache, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
@@ -92,6 +94,37 @@ impl ActionStep {
 
     pub fn modulation(&self) -> &Tensor {
         &self.m
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for ActionStep {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.e, &self.m]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        use wamachine_core::graphs::fresh;
+        Ok(Self { e: fresh(&self.e)?, m: fresh(&self.m)? })
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for ActionCondition {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let mut t = vec![&self.context];
+        t.extend(self.cross.tensors());
+        t.extend(self.rope.tensors());
+        t.extend(self.prefill.tensors());
+        t
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Self {
+            context: wamachine_core::graphs::fresh(&self.context)?,
+            cross: self.cross.deep_copy()?,
+            rope: self.rope.deep_copy()?,
+            prefill: self.prefill.deep_copy()?,
+            horizon: self.horizon,
+        })
     }
 }
 

@@ -2,6 +2,8 @@
 //! move or drop; the action expert's condition holds one.
 
 use candle_core::{DType, Device, Result};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::{merge_heads, KvCache};
 
 /// `(K̃_ℓ, Ṽ_ℓ)` of every video layer ℓ, each `[B, heads, S_v, head_dim]` in the compute dtype:
@@ -61,5 +63,15 @@ impl PrefillCache {
     /// Bytes held (both keys and values of every layer).
     pub fn size_in_bytes(&self) -> usize {
         self.layers.iter().map(|kv| (kv.k.elem_count() + kv.v.elem_count()) * kv.k.dtype().size_in_bytes()).sum()
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for PrefillCache {
+    fn tensors(&self) -> Vec<&candle_core::Tensor> {
+        self.layers.tensors()
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Self { layers: self.layers.deep_copy()? })
     }
 }

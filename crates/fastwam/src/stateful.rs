@@ -32,6 +32,8 @@ use crate::idm;
 use crate::model::{FastWam, StepInput as DitInput};
 use crate::postprocess::{executable_actions, MinMax};
 use crate::video::{VideoCondition, VideoStep};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::BlockGraphs;
 
 /// The condition of one replan: the context `[text ; proprio]`, the video condition, the
 /// observation latent, and — after the prefill — the action condition.
@@ -67,6 +69,15 @@ pub struct FastWamPolicy {
     actions: Option<MinMax>,
     spec: ModelSpec,
     forecaster: Option<Forecaster>,
+    #[cfg(feature = "cuda")]
+    graphs: Option<Graphs>,
+}
+
+/// CUDA graphs of both experts' block segments ([`FastWamPolicy::with_cuda_graphs`]).
+#[cfg(feature = "cuda")]
+struct Graphs {
+    video: BlockGraphs<VideoStep, VideoCondition>,
+    action: BlockGraphs<ActionStep, ActionCondition>,
 }
 
 impl FastWamPolicy {
@@ -108,7 +119,42 @@ impl FastWamPolicy {
             ],
             device: text.device().clone(),
         };
-        Self { model, text, precision: SchedulePrecision::F32, actions: None, spec, forecaster: None }
+        Self {
+            model,
+            text,
+            precision: SchedulePrecision::F32,
+            actions: None,
+            spec,
+            forecaster: None,
+            #[cfg(feature = "cuda")]
+            graphs: None,
+        }
+    }
+
+    /// On a CUDA device, runs every block segment of both experts as a CUDA graph, captured at
+    /// its first call ([`wamachine_core::graphs`]): the action expert's 32 tokens make eager
+    /// launches host-bound. A no-op on the CPU and in builds without the `cuda` feature.
+    pub fn with_cuda_graphs(self, on: bool) -> Self {
+        #[cfg(feature = "cuda")]
+        {
+            let device = self.spec.device.clone();
+            let graphs = (on && device.is_cuda())
+                .then(|| Graphs { video: BlockGraphs::new(&device), action: BlockGraphs::new(&device) });
+            Self { graphs, ..self }
+        }
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = on;
+            self
+        }
+    }
+
+    /// Whether the block segments run as CUDA graphs.
+    pub fn cuda_graphs(&self) -> bool {
+        #[cfg(feature = "cuda")]
+        return self.graphs.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
     }
 
     /// The schedule's rounding (`Bf16Inputs` for the official bf16 eval).
@@ -203,11 +249,22 @@ impl WamModel for FastWamPolicy {
         ctx: &FastWamStep,
         cond: &FastWamCondition,
     ) -> ModelResult<Hidden> {
+        let (video, action) = (self.model.video(), self.model.action());
         match ctx {
-            FastWamStep::Video(step) => Ok(self.model.video().blocks(h, layers, step, &cond.video)?),
+            FastWamStep::Video(step) => {
+                #[cfg(feature = "cuda")]
+                if let Some(g) = &self.graphs {
+                    return Ok(g.video.run(&h, layers, step, &cond.video, |h, l, s, c| video.blocks(h, l, s, c))?);
+                }
+                Ok(video.blocks(h, layers, step, &cond.video)?)
+            }
             FastWamStep::Action(step) => {
-                let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
-                Ok(self.model.action().blocks(h, layers, step, action)?)
+                let cond = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+                #[cfg(feature = "cuda")]
+                if let Some(g) = &self.graphs {
+                    return Ok(g.action.run(&h, layers, step, cond, |h, l, s, c| action.blocks(h, l, s, c))?);
+                }
+                Ok(action.blocks(h, layers, step, cond)?)
             }
         }
     }

@@ -7,6 +7,8 @@ use std::ops::Range;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::{layer_norm_modulate, patchify, unpatchify, Activation, KvCache, Patch, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
@@ -173,6 +175,41 @@ impl VideoStep {
             six,
             d,
         ))
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for VideoStep {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.e, &self.m]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        use wamachine_core::graphs::fresh;
+        Ok(Self { e: fresh(&self.e)?, m: fresh(&self.m)?, ..self.clone() })
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for VideoCondition {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let mut t = vec![&self.context, &self.e0, &self.m0];
+        t.extend(self.cross.tensors());
+        t.extend(self.rope.tensors());
+        t.extend(self.mask.tensors());
+        t
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        use wamachine_core::graphs::fresh;
+        Ok(Self {
+            context: fresh(&self.context)?,
+            cross: self.cross.deep_copy()?,
+            rope: self.rope.deep_copy()?,
+            mask: self.mask.deep_copy()?,
+            latent: self.latent,
+            grid: self.grid,
+            e0: fresh(&self.e0)?,
+            m0: fresh(&self.m0)?,
+        })
     }
 }
 

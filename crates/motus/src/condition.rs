@@ -5,6 +5,8 @@
 use std::sync::Arc;
 
 use candle_core::{Result, Tensor};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::{fresh, GraphInput};
 use wamachine_core::nn::{KvCache, RopeTable};
 
 /// The text side of the condition: invariant for as long as the instruction is (an episode).
@@ -87,5 +89,38 @@ impl Condition {
     /// Patch grid `(F', H', W')` of the video tokens.
     pub fn grid(&self) -> (usize, usize, usize) {
         self.grid
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for TextContext {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let mut t = vec![&self.context];
+        t.extend(self.cross_kv.tensors());
+        t
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Self { context: fresh(&self.context)?, cross_kv: self.cross_kv.deep_copy()? })
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for Condition {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let mut t = self.text.tensors();
+        t.extend([&self.und, &self.state_token, &self.cond_latent]);
+        t.extend(self.rope.tensors());
+        t
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Self {
+            text: Arc::new(self.text.deep_copy()?),
+            und: fresh(&self.und)?,
+            state_token: fresh(&self.state_token)?,
+            cond_latent: fresh(&self.cond_latent)?,
+            rope: self.rope.deep_copy()?,
+            latent: self.latent,
+            grid: self.grid,
+        })
     }
 }

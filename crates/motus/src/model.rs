@@ -6,6 +6,8 @@ use std::sync::Arc;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
@@ -55,6 +57,18 @@ impl StepContext {
 
     pub fn action(&self) -> &TimeCond {
         &self.action
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl GraphInput for StepContext {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let mut t = self.video.tensors();
+        t.extend(self.action.tensors());
+        t
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Self { video: self.video.deep_copy()?, action: self.action.deep_copy()? })
     }
 }
 

@@ -211,6 +211,17 @@ impl HeadSpace {
     }
 }
 
+#[cfg(feature = "cuda")]
+impl wamachine_core::graphs::GraphInput for TimeCond {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.e, &self.proj]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        use wamachine_core::graphs::fresh;
+        Ok(Self { e: fresh(&self.e)?, proj: fresh(&self.proj)? })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -30,6 +30,8 @@ use crate::condition::{Condition, TextContext};
 use crate::model::{Motus, MotusInput, StepContext};
 use crate::sampler::Frame0Reset;
 use crate::vlm::VlmFeatures;
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::BlockGraphs;
 
 /// Motus as a [`WamModel`].
 pub struct MotusPolicy {
@@ -40,6 +42,9 @@ pub struct MotusPolicy {
     action_range: Option<Tensor>,
     spec: ModelSpec,
     forecaster: Option<Forecaster>,
+    /// CUDA graphs of the coupled groups' segments ([`MotusPolicy::with_cuda_graphs`]).
+    #[cfg(feature = "cuda")]
+    graphs: Option<BlockGraphs<StepContext, Condition>>,
 }
 
 impl MotusPolicy {
@@ -77,7 +82,41 @@ impl MotusPolicy {
             ],
             device: text.context().device().clone(),
         };
-        Self { model, text, flow: FlowConfig::motus(), latent_frames: f, action_range: None, spec, forecaster: None }
+        Self {
+            model,
+            text,
+            flow: FlowConfig::motus(),
+            latent_frames: f,
+            action_range: None,
+            spec,
+            forecaster: None,
+            #[cfg(feature = "cuda")]
+            graphs: None,
+        }
+    }
+
+    /// On a CUDA device, runs every segment of coupled groups as a CUDA graph, captured at its
+    /// first call ([`wamachine_core::graphs`]). A no-op on the CPU and in builds without the
+    /// `cuda` feature.
+    pub fn with_cuda_graphs(self, on: bool) -> Self {
+        #[cfg(feature = "cuda")]
+        {
+            let device = self.spec.device.clone();
+            Self { graphs: (on && device.is_cuda()).then(|| BlockGraphs::new(&device)), ..self }
+        }
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = on;
+            self
+        }
+    }
+
+    /// Whether the group segments run as CUDA graphs.
+    pub fn cuda_graphs(&self) -> bool {
+        #[cfg(feature = "cuda")]
+        return self.graphs.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
     }
 
     /// The flow schedule (e.g. `FlowConfig::motus().with_precision(Bf16Linspace)`).
@@ -152,6 +191,10 @@ impl WamModel for MotusPolicy {
         ctx: &StepContext,
         cond: &Condition,
     ) -> ModelResult<Hidden> {
+        #[cfg(feature = "cuda")]
+        if let Some(g) = &self.graphs {
+            return Ok(g.run(&h, layers, ctx, cond, |h, l, s, c| self.model.blocks(h, l, s, c))?);
+        }
         Ok(self.model.blocks(h, layers, ctx, cond)?)
     }
 

@@ -46,6 +46,17 @@ pub struct RopeTable {
     pairing: RopePairing,
 }
 
+#[cfg(feature = "cuda")]
+impl crate::graphs::GraphInput for RopeTable {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.angles, &self.cos, &self.sin]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        use crate::graphs::fresh;
+        Ok(Self { angles: fresh(&self.angles)?, cos: fresh(&self.cos)?, sin: fresh(&self.sin)?, pairing: self.pairing })
+    }
+}
+
 impl RopeTable {
     /// Angles for a `(t, h, w)` grid, tokens in t-major, then h, then w order.
     pub fn grid_3d(

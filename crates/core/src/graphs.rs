@@ -1,0 +1,184 @@
+//! Layer segments of a fixed-shape DiT branch replayed as CUDA graphs (feature `cuda`).
+//!
+//! Eager candle launches every op from the host (~5-10 µs each); a branch with small token
+//! counts (Fast-WAM's 32-token action expert) is then bound by the host, not the GPU. A
+//! [`BlockGraphs`] captures `blocks(h, a..b, step, cond)` once per layer range and replays it.
+//!
+//! A graph always reads the same buffers, so the branch's inputs live in buffers owned here:
+//! every call copies the hidden state and the per-forward context in (device to device), and
+//! the replan condition only when its tensors are not the ones copied last (a new replan;
+//! compared by [`TensorId`], which candle never reuses). The copies cost a few µs: the context
+//! is a few modulation rows, `h` one activation, the condition is copied once per replan.
+//! A change of any shape or dtype drops every graph and captures again.
+
+use std::collections::HashMap;
+use std::ops::Range;
+use std::sync::Mutex;
+
+use candle_core::{Device, Result, Tensor, TensorId};
+
+use crate::cuda::{copy_into, GraphStep};
+use crate::hidden::Hidden;
+use crate::nn::KvCache;
+
+/// A value made of tensors that a graph reads: its tensors in a fixed order, and a copy of it
+/// in fresh buffers of the same shapes.
+pub trait GraphInput: Sized {
+    fn tensors(&self) -> Vec<&Tensor>;
+    fn deep_copy(&self) -> Result<Self>;
+}
+
+/// `t` in a fresh contiguous buffer.
+pub fn fresh(t: &Tensor) -> Result<Tensor> {
+    let d = t.zeros_like()?;
+    copy_into(&d, t)?;
+    Ok(d)
+}
+
+impl GraphInput for Tensor {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![self]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        fresh(self)
+    }
+}
+
+impl<T: GraphInput> GraphInput for Option<T> {
+    fn tensors(&self) -> Vec<&Tensor> {
+        self.as_ref().map_or_else(Vec::new, T::tensors)
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        self.as_ref().map(T::deep_copy).transpose()
+    }
+}
+
+impl<T: GraphInput> GraphInput for Vec<T> {
+    fn tensors(&self) -> Vec<&Tensor> {
+        self.iter().flat_map(T::tensors).collect()
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        self.iter().map(T::deep_copy).collect()
+    }
+}
+
+impl GraphInput for KvCache {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.k, &self.v]
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(KvCache { k: fresh(&self.k)?, v: fresh(&self.v)? })
+    }
+}
+
+impl GraphInput for Hidden {
+    fn tensors(&self) -> Vec<&Tensor> {
+        self.iter().map(|(_, t)| t).collect()
+    }
+    fn deep_copy(&self) -> Result<Self> {
+        self.map(|_, t| fresh(t))
+    }
+}
+
+/// Shapes and dtypes of a value's tensors: two values with the same layout fit one graph.
+fn layout<T: GraphInput>(value: &T) -> Vec<(Vec<usize>, candle_core::DType)> {
+    value.tensors().into_iter().map(|t| (t.dims().to_vec(), t.dtype())).collect()
+}
+
+fn ids<T: GraphInput>(value: &T) -> Vec<TensorId> {
+    value.tensors().into_iter().map(Tensor::id).collect()
+}
+
+/// Copies every tensor of `src` into the matching buffer of `dst` (same layout).
+fn copy_all<T: GraphInput>(dst: &T, src: &T) -> Result<()> {
+    for (d, s) in dst.tensors().into_iter().zip(src.tensors()) {
+        copy_into(d, s)?;
+    }
+    Ok(())
+}
+
+/// A captured graph. CUDA graph handles belong to the context, not to a thread; the
+/// [`BlockGraphs`] mutex serializes every use.
+struct Graph(GraphStep);
+
+// SAFETY: `CudaGraph` holds raw driver handles (not auto-Send); the driver allows launching
+// and destroying a graph exec from any thread of its context, and each `Graph` is only
+// reached through the mutex of its `BlockGraphs`.
+unsafe impl Send for Graph {}
+
+/// The buffers the graphs read and the graphs per layer range.
+struct Bound<S, C> {
+    h: Hidden,
+    step: S,
+    cond: C,
+    cond_ids: Vec<TensorId>,
+    graphs: HashMap<(usize, usize), Graph>,
+}
+
+/// CUDA graphs of one branch's layer segments (see the module docs).
+pub struct BlockGraphs<S, C> {
+    device: Device,
+    bound: Mutex<Option<Bound<S, C>>>,
+}
+
+impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
+    pub fn new(device: &Device) -> Self {
+        Self { device: device.clone(), bound: Mutex::new(None) }
+    }
+
+    /// `blocks(h, layers, step, cond)` from the graph of `layers` (captured at its first call;
+    /// `blocks` must make no host reads and no synchronization). The result is in fresh
+    /// buffers (the graph rewrites its own at the next replay).
+    pub fn run(
+        &self,
+        h: &Hidden,
+        layers: Range<usize>,
+        step: &S,
+        cond: &C,
+        blocks: impl Fn(Hidden, Range<usize>, &S, &C) -> Result<Hidden>,
+    ) -> Result<Hidden> {
+        let mut guard = self.bound.lock().map_err(|_| candle_core::Error::Msg("BlockGraphs: poisoned".into()))?;
+        let fits = guard.as_ref().is_some_and(|b| {
+            layout(&b.h) == layout(h) && layout(&b.step) == layout(step) && layout(&b.cond) == layout(cond)
+        });
+        if fits {
+            let b = guard.as_mut().expect("checked above");
+            copy_all(&b.h, h)?;
+            copy_all(&b.step, step)?;
+            let cond_ids = ids(cond);
+            if cond_ids != b.cond_ids {
+                copy_all(&b.cond, cond)?;
+                b.cond_ids = cond_ids;
+            }
+        } else {
+            *guard = Some(Bound {
+                h: h.deep_copy()?,
+                step: step.deep_copy()?,
+                cond: cond.deep_copy()?,
+                cond_ids: ids(cond),
+                graphs: HashMap::new(),
+            });
+        }
+        let b = guard.as_mut().expect("bound above");
+        let key = (layers.start, layers.end);
+        if !b.graphs.contains_key(&key) {
+            let (hs, ss, cs) = (&b.h, &b.step, &b.cond);
+            let graph = GraphStep::capture(&self.device, 1, || {
+                Ok(blocks(hs.clone(), layers.clone(), ss, cs)?.tensors().into_iter().cloned().collect())
+            })?;
+            b.graphs.insert(key, Graph(graph));
+        }
+        let graph = &b.graphs[&key].0;
+        graph.replay()?;
+        let outputs = graph.outputs();
+        if outputs.len() != h.len() {
+            candle_core::bail!("BlockGraphs: blocks returned {} streams for {} in", outputs.len(), h.len());
+        }
+        Hidden::new(h.names().zip(outputs).map(|(s, t)| Ok((s, t.copy()?))).collect::<Result<_>>()?)
+    }
+
+    /// Layer ranges captured so far.
+    pub fn captured(&self) -> usize {
+        self.bound.lock().map_or(0, |b| b.as_ref().map_or(0, |b| b.graphs.len()))
+    }
+}
