@@ -2,7 +2,7 @@
 
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::timestep_sinusoid;
+use wamachine_core::nn::{sinusoid, timestep_frequencies};
 
 use super::{Linear, RmsNormF32};
 use crate::config::Config;
@@ -16,6 +16,8 @@ const BASE: f64 = 10000.0;
 pub(crate) struct TimestepEmbedder {
     linear_1: Linear,
     linear_2: Linear,
+    /// `ω_i = 10000^(−i/(D/2))` (f32), kept on the device: no upload per forward.
+    freqs: Tensor,
 }
 
 impl TimestepEmbedder {
@@ -25,6 +27,7 @@ impl TimestepEmbedder {
         Ok(Self {
             linear_1: Linear::new(d, d, vb.pp("linear_1"))?,
             linear_2: Linear::new(d, 3 * d, vb.pp("linear_2"))?,
+            freqs: timestep_frequencies(d / 2, BASE, DType::F32, vb.device())?,
         })
     }
 
@@ -59,7 +62,10 @@ pub(crate) fn time_embedding(
     dtype: DType,
 ) -> Result<TimeEmbedding> {
     let tau = timesteps.to_dtype(dtype)?.to_dtype(DType::F32)?;
-    let sinusoid = timestep_sinusoid(&tau, dim / 2, BASE, DType::F32)?.to_dtype(dtype)?;
+    if embedder.freqs.dim(0)? != dim / 2 {
+        candle_core::bail!("time embedding of width {dim} with {} frequencies", embedder.freqs.dim(0)?);
+    }
+    let sinusoid = sinusoid(&tau, &embedder.freqs)?.to_dtype(dtype)?;
     let adaln_lora = embedder.forward(&sinusoid)?;
     let emb = norm.forward(&sinusoid)?;
     let emb_silu = emb.silu()?;
@@ -71,6 +77,7 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use candle_nn::VarMap;
+    use wamachine_core::nn::timestep_sinusoid;
 
     #[test]
     fn sinusoid_norm_and_lora() {
