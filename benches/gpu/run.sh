@@ -12,8 +12,10 @@
 #                  short form of bench_<m> when device time is scarce)
 #   natural_<m>    the same, --mode stateful, gates NATURAL (seeded random weights' own rates)
 #   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off (finding 1)
-#   concurrent     cosmos --mode stateful, forced rates, prefix on the worker thread while the
-#                  simulated execution (100 ms per chunk) runs
+#   eager_<m>      --mode native --replans 20 --no-cuda-graphs (block segments eager: the
+#                  CUDA-graph A/B; Fast-WAM and Motus replay their segments as graphs by default)
+#   concurrent_<m> --mode stateful, forced rates, prefix on the episode worker thread (its own
+#                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
 #   profile        gpu_profile profile (phase-A op profile, same-card baseline)
 # Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
 # that fails with it is repeated without). A section is skipped when its estimate no longer
@@ -33,12 +35,14 @@ cat .gpu/BUILD_INFO 2>/dev/null | tee -a "$RES/card.txt"
 declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816"
                    [fastwam]="--set or.force=rate:0.835 --set rr.force=rate:0.792"
                    [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
-declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60 [concurrent]=40
+declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60
+                 [concurrent_cosmos]=40 [concurrent_fastwam]=60 [concurrent_motus]=70
+                 [eager_cosmos]=20 [eager_fastwam]=35 [eager_motus]=35
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
                  [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
-all="kernels guard bench_cosmos bench_fastwam bench_motus o2a natural_cosmos natural_fastwam natural_motus nocache_cosmos nocache_fastwam nocache_motus concurrent profile"
+all="kernels guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
 sections="${*:-$all}"
 skipped=""
 bench() { # name, args...  (interposer preloaded; repeated without it on failure)
@@ -73,7 +77,10 @@ for s in $sections; do
     stateful_*) m=${s#stateful_}; bench "$s" --model "$m" --mode stateful --replans 50 ${FORCE[$m]}; rc=$? ;;
     natural_*) m=${s#natural_}; bench "$s" --model "$m" --mode stateful --replans 50; rc=$? ;;
     nocache_*) m=${s#nocache_}; WAMACHINE_PARAM_CACHE=0 bench "$s" --model "$m" --mode native --replans 10; rc=$? ;;
-    concurrent) bench "$s" --model cosmos --mode stateful --replans 50 --execution concurrent --exec-ms 100 ${FORCE[cosmos]}; rc=$? ;;
+    eager_*) m=${s#eager_}; bench "$s" --model "$m" --mode native --replans 20 --no-cuda-graphs; rc=$? ;;
+    # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
+    # each prefix and delay the next replan (run 2 measured that delay as O2A)
+    concurrent_*) m=${s#concurrent_}; bench "$s" --model "$m" --mode stateful --replans 50 --execution concurrent --exec-ms 100 --no-compare ${FORCE[$m]}; rc=$? ;;
     *) echo "unknown section $s"; rc=2 ;;
   esac
   echo "== section $s: rc=$rc, $(( $(date +%s) - t0 )) s"

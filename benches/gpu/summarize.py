@@ -23,9 +23,10 @@ def bench_table(kind, title):
     print("| model | mode | GPU ms/replan mean | p50 | p95 | O2A ms mean | p50 | p95 | ×native (GPU) | layer evals/replan | ×native (layers) | GPU/layers − 1 | r_RR | skip | r_OR | coverage | action RMSE vs native |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in REF:
-        if kind == "concurrent" and m != "cosmos":
+        # run 2 named the (Cosmos-only) concurrent run `concurrent`
+        j = load(f"{kind}_{m}.json") or (load("concurrent.json") if kind == "concurrent" and m == "cosmos" else None)
+        if not j and kind in ("concurrent", "eager"):
             continue
-        j = load(f"{kind}_{m}.json" if kind != "concurrent" else "concurrent.json")
         if not j:
             print(f"| {TITLE[m]} | (not run) |" + " |" * 15); continue
         nat = j["modes"].get("native")
@@ -51,11 +52,10 @@ def gpu_table():
     print("\n### Peak GPU memory and CUDA driver calls per replan (interposer counts)\n")
     print("| model | run | mode | param cache | peak pool used GiB | inside DiT spans: HtoD / DtoH / other memcpy / syncs / launches | whole replan cycle: HtoD / DtoH (bytes) / syncs | engine gate+result reads |")
     print("|---|---|---|---|---|---|---|---|")
-    for kind in ("bench", "stateful", "natural", "nocache", "concurrent"):
+    for kind in ("bench", "stateful", "natural", "nocache", "eager", "concurrent"):
         for m in REF:
-            name = f"{kind}_{m}" if kind != "concurrent" else ("concurrent" if m == "cosmos" else None)
-            if not name: continue
-            j = load(f"{name}-gpu.json")
+            name = f"{kind}_{m}"
+            j = load(f"{name}-gpu.json") or (load("concurrent-gpu.json") if name == "concurrent_cosmos" else None)
             if not j: continue
             for k, g in j["modes"].items():
                 if not g: continue
@@ -74,7 +74,7 @@ def guard():
         if "error" in v:
             print(f"| {m} | ERROR {v['error'][:80]} | | |"); continue
         for key in sorted(k[:-4] for k in v if k.endswith(".rel") and not k.endswith(".max_rel")):
-            print(f"| {m} | {key} | {v[key+'.rel']:.2e} | {v[key+'.max_rel']:.2e} |")
+            print(f"| {m} | {key} | {v[key+'.rel']:.2e} | {format(v[key+'.max_rel'], '.2e') if key+'.max_rel' in v else '-'} |")
 
 def o2a():
     j = load("o2a.json")
@@ -100,5 +100,6 @@ targets()
 bench_table("stateful", "Native + stateful, acceptance forced to the paper's rates (short form of the ablation)")
 bench_table("natural", "Stateful with natural gates (seeded random weights' own acceptance)")
 bench_table("nocache", "Native with candle's small-upload cache off (finding 1 A/B)")
-bench_table("concurrent", "Cosmos, forced rates, prefix on the episode worker thread during 100 ms of simulated execution per chunk (O2A excludes a prefix that finished in time)")
+bench_table("eager", "Native with the block segments run eagerly (`--no-cuda-graphs`; CUDA-graph A/B)")
+bench_table("concurrent", "Forced rates, prefix on the episode worker thread during 100 ms of simulated execution per chunk (O2A excludes a prefix that finished in time)")
 gpu_table(); guard(); o2a()
