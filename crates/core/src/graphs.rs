@@ -138,14 +138,17 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
         blocks: impl Fn(Hidden, Range<usize>, &S, &C) -> Result<Hidden>,
     ) -> Result<Hidden> {
         let mut guard = self.bound.lock().map_err(|_| candle_core::Error::Msg("BlockGraphs: poisoned".into()))?;
+        let cond_ids = ids(cond);
+        // the condition copied last has the bound layout by construction
         let fits = guard.as_ref().is_some_and(|b| {
-            layout(&b.h) == layout(h) && layout(&b.step) == layout(step) && layout(&b.cond) == layout(cond)
+            layout(&b.h) == layout(h)
+                && layout(&b.step) == layout(step)
+                && (b.cond_ids == cond_ids || layout(&b.cond) == layout(cond))
         });
         if fits {
             let b = guard.as_mut().expect("checked above");
             copy_all(&b.h, h)?;
             copy_all(&b.step, step)?;
-            let cond_ids = ids(cond);
             if cond_ids != b.cond_ids {
                 copy_all(&b.cond, cond)?;
                 b.cond_ids = cond_ids;
@@ -155,7 +158,7 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
                 h: h.deep_copy()?,
                 step: step.deep_copy()?,
                 cond: cond.deep_copy()?,
-                cond_ids: ids(cond),
+                cond_ids,
                 graphs: HashMap::new(),
             });
         }

@@ -160,14 +160,23 @@ impl ActionDit {
         &self.cfg
     }
 
+    /// The 1-D RoPE table of chunks of `horizon` actions (build it once: on a GPU it is an
+    /// upload, 16 KB at full size).
+    pub fn rope(&self, horizon: usize, device: &candle_core::Device) -> Result<RopeTable> {
+        action_rope(self.cfg.head_dim, horizon, device)
+    }
+
     /// The replan condition for `context [B, L, text_dim]`, the video `prefill` cache and
-    /// chunks of `horizon` actions.
-    pub fn condition(&self, context: &Tensor, prefill: PrefillCache, horizon: usize) -> Result<ActionCondition> {
+    /// the chunk's RoPE table ([`ActionDit::rope`]; its rows fix the chunk length).
+    pub fn condition(&self, context: &Tensor, prefill: PrefillCache, rope: &RopeTable) -> Result<ActionCondition> {
+        let (horizon, pairs) = rope.angles().dims2()?;
+        if 2 * pairs != self.cfg.head_dim {
+            candle_core::bail!("action RoPE table has {pairs} pairs, the head dim is {}", self.cfg.head_dim);
+        }
         let c = self.text_embedding.forward(context)?;
         let cross: Vec<KvCache> = self.blocks.iter().map(|b| b.cross_attn.context_kv(&c)).collect::<Result<_>>()?;
         check_prefill(&prefill, self.blocks.len(), cross.first().map(|kv| &kv.k))?;
-        let rope = action_rope(self.cfg.head_dim, horizon, context.device())?;
-        Ok(ActionCondition { context: c, cross, rope, prefill, horizon })
+        Ok(ActionCondition { context: c, cross, rope: rope.clone(), prefill, horizon })
     }
 }
 

@@ -6,6 +6,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::checkpoint::{build_strict, Checkpoint, CheckpointError, KeyMap};
+use wamachine_core::nn::RopeTable;
 
 use crate::action::{ActionCondition, ActionDit};
 use crate::cache::PrefillCache;
@@ -28,6 +29,8 @@ pub struct FastWam {
     video: VideoDit,
     action: ActionDit,
     proprio_encoder: Linear,
+    /// The action chunk's RoPE table, built once (every replan's action condition holds it).
+    action_rope: RopeTable,
     cfg: Config,
 }
 
@@ -37,9 +40,11 @@ impl FastWam {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::wrap)?;
         let mixtures = vb.pp("mot").pp("mixtures");
+        let action = ActionDit::new(&cfg.action, mixtures.pp("action"))?;
         Ok(Self {
             video: VideoDit::new(&cfg.video, mixtures.pp("video"))?,
-            action: ActionDit::new(&cfg.action, mixtures.pp("action"))?,
+            action_rope: action.rope(cfg.sizes.action_horizon, vb.device())?,
+            action,
             proprio_encoder: Linear::new(cfg.proprio_dim, cfg.video.text_dim, vb.pp("proprio_encoder"))?,
             cfg: cfg.clone(),
         })
@@ -90,6 +95,6 @@ impl FastWam {
 
     /// The action branch's replan condition, holding `prefill`.
     pub fn action_condition(&self, context: &Tensor, prefill: PrefillCache) -> Result<ActionCondition> {
-        self.action.condition(context, prefill, self.cfg.sizes.action_horizon)
+        self.action.condition(context, prefill, &self.action_rope)
     }
 }

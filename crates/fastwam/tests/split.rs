@@ -7,6 +7,7 @@ mod common;
 use candle_core::{DType, Device};
 use common::{bits, check_segments, GOLDEN};
 use wamachine_core::golden::Golden;
+use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing, RopeTable};
 use wamachine_core::{LayerSplit, SplitDit, Stream};
 use wamachine_fastwam::{verify::checkpoint_file, Config, FastWam, StepInput};
 
@@ -33,6 +34,20 @@ fn segments_are_bit_identical_on_the_golden_model() {
         assert_eq!(bits(&a.k), bits(&b.k));
         assert_eq!(bits(&a.v), bits(&b.v));
     }
+
+    // the chunk's RoPE table fixes the horizon; a table of another head dim is refused by name
+    let wrong = RopeTable::positions_1d(
+        RopeAxis { pairs: 3, theta: 10000.0 },
+        &[0.0, 1.0],
+        RopeFreqs::F64,
+        RopePairing::Interleaved,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let err = model.action().condition(&context, cache.clone(), &wrong).unwrap_err().to_string();
+    assert!(err.contains("RoPE table has 3 pairs"), "{err}");
+    let five = model.action().condition(&context, cache.clone(), &model.action().rope(5, &Device::Cpu).unwrap());
+    assert_eq!(five.unwrap().horizon(), 5);
 
     let acond = model.action_condition(&context, cache).unwrap();
     let a = golden.tensor("action.x").unwrap().clone();
