@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo build --release --features cuda --bench gpu_profile     # then pack and run on the GPU:
-//! gpu_profile [kernels] [profile] [guard] [--models cosmos,fastwam,motus] [--reps N]
+//! gpu_profile [kernels] [profile] [guard] [o2a] [gemm] [--models cosmos,fastwam,motus] [--reps N]
 //!             [--baseline-reps N] [--golden DIR] [--json FILE]
 //! ```
 //! - `kernels`: every fused kernel against its CPU reference (the candle-op composition in f32
@@ -18,6 +18,11 @@
 //!   code decodes (Wan2.1 for Cosmos, Wan2.2 for Fast-WAM / Motus), and Motus's Qwen3-VL-2B
 //!   feature pass (190 prompt tokens incl. 120 merged image tokens of a 384 × 320 frame);
 //!   CUDA events (median of `--reps`, 2 warm-ups) and host wall time with a synchronize.
+//!
+//! - `gemm`: the bf16 GEMM shapes of the DiTs (small M: Fast-WAM's 294 video and 32 action tokens,
+//!   Motus's 360 video tokens; Cosmos's 1764) as the models run them (`candle_nn::Linear` on a
+//!   3-D input) and in the forms a fix could take: a 2-D call, the operands swapped
+//!   (`w·xᵀ`), M padded to a multiple of 128, q/k/v fused into one `N = 3·D` GEMM.
 //!
 //! Without the `cuda` feature this bench only prints how to build it.
 
@@ -56,6 +61,7 @@ mod gpu {
         profile: bool,
         guard: bool,
         o2a: bool,
+        gemm: bool,
         models: Vec<String>,
         reps: usize,
         baseline_reps: usize,
@@ -69,6 +75,7 @@ mod gpu {
             profile: false,
             guard: false,
             o2a: false,
+            gemm: false,
             models: vec!["cosmos".into(), "fastwam".into(), "motus".into()],
             reps: 7,
             baseline_reps: 2,
@@ -84,6 +91,7 @@ mod gpu {
                 "profile" => (o.profile, any) = (true, true),
                 "guard" => (o.guard, any) = (true, true),
                 "o2a" => (o.o2a, any) = (true, true),
+                "gemm" => (o.gemm, any) = (true, true),
                 "all" => (o.kernels, o.profile, o.guard, any) = (true, true, true, true),
                 "--models" => o.models = val()?.split(',').map(str::to_string).collect(),
                 "--reps" => o.reps = val()?.parse()?,
@@ -128,6 +136,16 @@ mod gpu {
                 Err(e) => {
                     println!("KERNEL CHECKS FAILED TO RUN: {e:#}");
                     report["kernels_error"] = json!(format!("{e:#}"));
+                }
+            }
+            save(&opts, &report)?;
+        }
+        if opts.gemm {
+            match gemm(&dev) {
+                Ok(rows) => report["gemm"] = Value::Array(rows),
+                Err(e) => {
+                    println!("GEMM TABLE FAILED: {e:#}");
+                    report["gemm_error"] = json!(format!("{e:#}"));
                 }
             }
             save(&opts, &report)?;
@@ -1063,6 +1081,78 @@ mod gpu {
             weights_bytes: weights,
         };
         run_workload(dev, opts, w)
+    }
+
+    // ------------------------------------------------------------------ GEMM shapes
+
+    /// GPU ms of one call of `f`: the median over 5 repetitions of 20 back-to-back calls.
+    fn per_call_ms(dev: &Device, mut f: impl FnMut() -> Result<Tensor>) -> Result<f64> {
+        let (ms, _) = gpu_ms(dev, 1, 5, || {
+            for _ in 0..20 {
+                f()?;
+            }
+            Ok(())
+        })?;
+        Ok(ms / 20.0)
+    }
+
+    /// The table of `gemm` (module docs): per shape `(label, M, K, N)`, the variants' µs and
+    /// TFLOP/s (`2·M·K·N` per call; the padded and fused rows count the useful work only).
+    fn gemm(dev: &Device) -> Result<Vec<Value>> {
+        use candle_core::Module;
+        println!(
+            "\n== bf16 GEMMs at the DiTs' shapes: x [M,K] times w [N,K]ᵀ (µs per call, TFLOP/s of the useful work)"
+        );
+        let shapes: [(&str, usize, usize, usize); 9] = [
+            ("fastwam video q/k/v/o", 294, 3072, 3072),
+            ("fastwam video ffn up", 294, 3072, 14336),
+            ("fastwam video ffn down", 294, 14336, 3072),
+            ("fastwam action q/k/v/o", 32, 1024, 1024),
+            ("motus video q/k/v/o", 360, 3072, 3072),
+            ("motus video ffn up", 360, 3072, 14336),
+            ("cosmos q/k/v/o", 1764, 2048, 2048),
+            ("cosmos mlp up", 1764, 2048, 8192),
+            ("cosmos mlp down", 1764, 8192, 2048),
+        ];
+        let rand =
+            |dims: &[usize]| -> Result<Tensor> { Ok(Tensor::randn(0f32, 1f32, dims, dev)?.to_dtype(DType::BF16)?) };
+        let mut rows = Vec::new();
+        for (label, m, k, n) in shapes {
+            let flop = 2.0 * (m * k * n) as f64;
+            let x = rand(&[1, m, k])?;
+            let w = rand(&[n, k])?;
+            let x2 = x.squeeze(0)?;
+            let mp = m.div_ceil(128) * 128;
+            let xp = rand(&[mp, k])?;
+            let mut variants: Vec<(&str, f64)> = vec![
+                (
+                    "linear 3-D (as the models)",
+                    per_call_ms(dev, || Ok(candle_nn::Linear::new(w.clone(), None).forward(&x)?))?,
+                ),
+                ("2-D x·wᵀ", per_call_ms(dev, || Ok(x2.matmul(&w.t()?)?))?),
+                ("swapped w·xᵀ", per_call_ms(dev, || Ok(w.matmul(&x2.t()?)?))?),
+                ("M padded to 128s", per_call_ms(dev, || Ok(xp.matmul(&w.t()?)?))?),
+            ];
+            if n == k {
+                let w3 = rand(&[3 * n, k])?;
+                let fused = per_call_ms(dev, || Ok(x2.matmul(&w3.t()?)?))?;
+                variants.push(("q/k/v fused (N = 3·D), per projection", fused / 3.0));
+            }
+            let base = variants[0].1;
+            println!("  {label} (M {m}, K {k}, N {n})");
+            let mut row = json!({ "label": label, "m": m, "k": k, "n": n });
+            for (name, ms) in &variants {
+                println!(
+                    "    {name:<42} {:8.1} µs  {:6.0} TFLOP/s  {:5.2}x",
+                    ms * 1e3,
+                    flop / (ms * 1e-3) / 1e12,
+                    base / ms
+                );
+                row[*name] = json!({ "us": ms * 1e3, "tflops": flop / (ms * 1e-3) / 1e12 });
+            }
+            rows.push(row);
+        }
+        Ok(rows)
     }
 
     // ------------------------------------------------------------------ accuracy guard

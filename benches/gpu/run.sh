@@ -4,6 +4,8 @@
 # Sections (default: all, in this order):
 #   kernels        fused kernels vs their CPU references (gpu_profile kernels); a kernel family
 #                  whose check fails stays off (WAMACHINE_FUSED) in every later section
+#   gemm           the DiTs' bf16 GEMM shapes as the models run them and in alternative forms
+#                  (gpu_profile gemm: swapped operands, padded M, fused q/k/v)
 #   guard          accuracy guard: bf16 GPU vs f32 CPU on the small golden configs
 #   o2a            O2A breakdown: VAE encode/decode per model, Motus's Qwen3-VL pass (full size)
 #   bench_<m>      wamachine bench --size full --device cuda --dtype bf16 --mode ablation
@@ -35,14 +37,14 @@ cat .gpu/BUILD_INFO 2>/dev/null | tee -a "$RES/card.txt"
 declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816"
                    [fastwam]="--set or.force=rate:0.835 --set rr.force=rate:0.792"
                    [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
-declare -A EST=( [kernels]=30 [guard]=40 [o2a]=60 [profile]=60
+declare -A EST=( [kernels]=30 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [concurrent_cosmos]=40 [concurrent_fastwam]=60 [concurrent_motus]=70
                  [eager_cosmos]=20 [eager_fastwam]=35 [eager_motus]=35
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
                  [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
-all="kernels guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
+all="kernels gemm guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
 sections="${*:-$all}"
 skipped=""
 bench() { # name, args...  (interposer preloaded; repeated without it on failure)
@@ -70,6 +72,7 @@ for s in $sections; do
       if [ -n "$on" ]; then
         export WAMACHINE_FUSED="$on"; echo "  a kernel check failed: later sections run with WAMACHINE_FUSED=$on"
       fi ;;
+    gemm) timeout 90 "$BIN/gpu_profile" gemm --json "$RES/gemm.json" > "$RES/gemm.txt" 2>&1; rc=$?; cat "$RES/gemm.txt" ;;
     guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;
     o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
     profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;
