@@ -22,9 +22,8 @@ pub fn bench_json(model: &str, size: &str, device: &Device, dtype: &str, runs: &
 
 /// The hardware: the GPU's name, or the CPU model with its thread count.
 pub fn card(device: &Device) -> String {
-    let described = wamachine_core::device::describe(device);
-    if let (Some(a), Some(b)) = (described.find('('), described.rfind(')')) {
-        return described[a + 1..b].to_string();
+    if let Some(gpu) = wamachine_core::device::gpu_name(device) {
+        return gpu;
     }
     let threads = std::thread::available_parallelism().map_or(1, usize::from);
     let cpu = std::fs::read_to_string("/proc/cpuinfo")

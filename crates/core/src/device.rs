@@ -79,15 +79,20 @@ pub fn name(device: &Device) -> String {
     }
 }
 
-/// A short human-readable name: `cpu`, or `cuda:N (NVIDIA H100 80GB HBM3)`.
-pub fn describe(device: &Device) -> String {
+/// The GPU's name (`NVIDIA H100 80GB HBM3`); `None` on the CPU.
+pub fn gpu_name(device: &Device) -> Option<String> {
     match device {
         #[cfg(feature = "cuda")]
-        Device::Cuda(d) => {
-            let gpu = d.cuda_stream().context().name().unwrap_or_else(|_| "unknown GPU".into());
-            format!("{} ({gpu})", name(device))
-        }
-        _ => name(device),
+        Device::Cuda(d) => Some(d.cuda_stream().context().name().unwrap_or_else(|_| "unknown GPU".into())),
+        _ => None,
+    }
+}
+
+/// A short human-readable name: `cpu`, or `cuda:N (NVIDIA H100 80GB HBM3)`.
+pub fn describe(device: &Device) -> String {
+    match gpu_name(device) {
+        Some(gpu) => format!("{} ({gpu})", name(device)),
+        None => name(device),
     }
 }
 
@@ -145,6 +150,7 @@ mod tests {
         assert!(matches!(parse("cpu"), Ok(Device::Cpu)));
         assert_eq!(name(&Device::Cpu), "cpu");
         assert_eq!(describe(&Device::Cpu), "cpu");
+        assert_eq!(gpu_name(&Device::Cpu), None);
     }
 
     #[cfg(not(feature = "cuda"))]
