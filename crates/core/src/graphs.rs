@@ -179,9 +179,4 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
         }
         Hidden::new(h.names().zip(outputs).map(|(s, t)| Ok((s, t.copy()?))).collect::<Result<_>>()?)
     }
-
-    /// Layer ranges captured so far.
-    pub fn captured(&self) -> usize {
-        self.bound.lock().map_or(0, |b| b.as_ref().map_or(0, |b| b.graphs.len()))
-    }
 }
