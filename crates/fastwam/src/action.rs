@@ -28,7 +28,6 @@ pub struct ActionCondition {
     cross: Vec<KvCache>,
     rope: RopeTable,
     prefill: PrefillCache,
-    horizon: usize,
 }
 
 impl ActionCondition {
@@ -53,7 +52,7 @@ impl ActionCondition {
 
     /// Action chunk length S_a.
     pub fn horizon(&self) -> usize {
-        self.horizon
+        self.rope.angles().dims()[0]
     }
 
     /// The same condition over another prefill cache (e.g. after rebinding the video).
@@ -123,7 +122,6 @@ impl GraphInput for ActionCondition {
             cross: self.cross.deep_copy()?,
             rope: self.rope.deep_copy()?,
             prefill: self.prefill.deep_copy()?,
-            horizon: self.horizon,
         })
     }
 }
@@ -169,14 +167,14 @@ impl ActionDit {
     /// The replan condition for `context [B, L, text_dim]`, the video `prefill` cache and
     /// the chunk's RoPE table ([`ActionDit::rope`]; its rows fix the chunk length).
     pub fn condition(&self, context: &Tensor, prefill: PrefillCache, rope: &RopeTable) -> Result<ActionCondition> {
-        let (horizon, pairs) = rope.angles().dims2()?;
+        let (_, pairs) = rope.angles().dims2()?;
         if 2 * pairs != self.cfg.head_dim {
             candle_core::bail!("action RoPE table has {pairs} pairs, the head dim is {}", self.cfg.head_dim);
         }
         let c = self.text_embedding.forward(context)?;
         let cross: Vec<KvCache> = self.blocks.iter().map(|b| b.cross_attn.context_kv(&c)).collect::<Result<_>>()?;
         check_prefill(&prefill, self.blocks.len(), cross.first().map(|kv| &kv.k))?;
-        Ok(ActionCondition { context: c, cross, rope: rope.clone(), prefill, horizon })
+        Ok(ActionCondition { context: c, cross, rope: rope.clone(), prefill })
     }
 }
 
@@ -195,11 +193,11 @@ impl SplitDit for ActionDit {
     /// `h_0 = action_encoder(a)` (spec §4.2) and the step's time rows.
     fn embed(&self, input: &StepInput, cond: &ActionCondition) -> Result<(Hidden, ActionStep)> {
         let (_, s, a) = input.latent.dims3()?;
-        if s != cond.horizon || a != self.cfg.action_dim {
+        if s != cond.horizon() || a != self.cfg.action_dim {
             candle_core::bail!(
                 "action chunk {:?} does not match {} actions × {}",
                 input.latent.dims(),
-                cond.horizon,
+                cond.horizon(),
                 self.cfg.action_dim
             );
         }
