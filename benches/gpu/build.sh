@@ -16,12 +16,28 @@ cp "$bin" /tmp/wam-pack/gpu_profile
 cp "$CARGO_TARGET_DIR/release/wamachine" /tmp/wam-pack/wamachine
 cp "$CARGO_TARGET_DIR/release/train-tiny" /tmp/wam-pack/train-tiny
 gcc -O2 -Wall -shared -fPIC -o /tmp/wam-pack/libcopycount.so benches/gpu/copycount.c -ldl
+# the kernel profiler (CUPTI injection library) and CUPTI itself, from NVIDIA's pinned PyPI wheel
+# (CUDA 13.0, the toolkit's version): the GPU machine's toolkit may not carry CUPTI
+CUPTI="${CUPTI:-$HOME/.cache/cuda-build/cupti-13.0.85/nvidia/cu13}"
+if [ ! -f "$CUPTI/lib/libcupti.so.13" ]; then
+  d=$(dirname "$(dirname "$CUPTI")"); mkdir -p "$d"
+  pip download -q --no-deps "nvidia-cuda-cupti==13.0.85" -d "$d"
+  (cd "$d" && python3 -m zipfile -e nvidia_cuda_cupti-13.0.85-*.whl .)
+fi
+gcc -O2 -Wall -shared -fPIC -I"$CUPTI/include" -I"$CUDA_ROOT/include" -o /tmp/wam-pack/libkernelprof.so \
+  benches/gpu/kernelprof.c "$CUPTI/lib/libcupti.so.13" -Wl,-rpath,'$ORIGIN'
+cp "$CUPTI/lib/libcupti.so.13" /tmp/wam-pack/
 # xz, not pack-gpu.sh's gzip: two CUDA binaries gzipped (30 MB) + the tracked tree (41 MB, most of
 # it tests/golden) exceed what a `run` call carries (64 MiB); xz halves the binaries. unpack.sh
 # decompresses with python3's lzma (present on the GPU machine; xz may not be).
-rm -rf .gpu && mkdir -p .gpu
-grep -qxF "/.gpu/" .git/info/exclude 2>/dev/null || echo "/.gpu/" >> .git/info/exclude
-for f in /tmp/wam-pack/*; do xz -T2 -6 -c "$f" > ".gpu/$(basename "$f").xz"; done
+# train-tiny goes to .gpu-train/ (carry it only for train.sh): with it, .gpu/ and the tracked tree
+# no longer fit one call's 64 MiB
+rm -rf .gpu .gpu-train && mkdir -p .gpu .gpu-train
+for d in /.gpu/ /.gpu-train/; do grep -qxF "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
+for f in /tmp/wam-pack/*; do
+  dst=.gpu; [ "$(basename "$f")" = train-tiny ] && dst=.gpu-train
+  xz -T2 -6 -c "$f" > "$dst/$(basename "$f").xz"
+done
 cat > .gpu/unpack.sh <<'UNPACK'
 #!/usr/bin/env bash
 set -e
@@ -29,16 +45,17 @@ here="$(cd "$(dirname "$0")" && pwd)"; mkdir -p /tmp/gpu-bin
 python3 - "$here" <<'PY'
 import lzma, os, sys
 here = sys.argv[1]
-for n in os.listdir(here):
-    if n.endswith(".xz"):
-        dst = os.path.join("/tmp/gpu-bin", n[:-3])
-        with lzma.open(os.path.join(here, n)) as src, open(dst, "wb") as out:
-            out.write(src.read())
-        os.chmod(dst, 0o755)
+for d in (here, os.path.join(here, "..", ".gpu-train")):
+    for n in sorted(os.listdir(d)) if os.path.isdir(d) else []:
+        if n.endswith(".xz"):
+            dst = os.path.join("/tmp/gpu-bin", n[:-3])
+            with lzma.open(os.path.join(d, n)) as src, open(dst, "wb") as out:
+                out.write(src.read())
+            os.chmod(dst, 0o755)
 PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
-cp benches/gpu/run.sh benches/gpu/train.sh .gpu/
+cp benches/gpu/run.sh benches/gpu/train.sh benches/gpu/kprof.py .gpu/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
-du -sh .gpu
+du -sh .gpu .gpu-train

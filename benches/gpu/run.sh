@@ -18,6 +18,8 @@
 #                  CUDA-graph A/B; Fast-WAM and Motus replay their segments as graphs by default)
 #   concurrent_<m> --mode stateful, forced rates, prefix on the episode worker thread (its own
 #                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
+#   kprof_<m>      CUPTI kernel trace (libkernelprof.so) of --mode stateful --replans 12, forced
+#                  rates: per-kernel GPU time, GPU busy vs idle (kprof.py); trace kept as .csv.gz
 #   profile        gpu_profile profile (phase-A op profile, same-card baseline)
 # Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
 # that fails with it is repeated without). A section is skipped when its estimate no longer
@@ -43,6 +45,7 @@ declare -A EST=( [kernels]=30 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
                  [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
+                 [kprof_cosmos]=40 [kprof_fastwam]=50 [kprof_motus]=50
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
 all="kernels gemm guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
 sections="${*:-$all}"
@@ -84,6 +87,13 @@ for s in $sections; do
     # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
     # each prefix and delay the next replan (run 2 measured that delay as O2A)
     concurrent_*) m=${s#concurrent_}; bench "$s" --model "$m" --mode stateful --replans 50 --execution concurrent --exec-ms 100 --no-compare ${FORCE[$m]}; rc=$? ;;
+    # kernel trace (CUPTI, libkernelprof.so) of a short forced-rate stateful run: native replans
+    # first, then stateful ones; kprof.py prints per-kernel totals and GPU busy/idle per segment
+    kprof_*) m=${s#kprof_}
+      CUDA_INJECTION64_PATH="$BIN/libkernelprof.so" KPROF_OUT="$RES/$s.csv" timeout 200 "$BIN/wamachine" bench --size full \
+        --device cuda --dtype bf16 --model "$m" --mode stateful --replans 12 --no-compare ${FORCE[$m]} \
+        --json "$RES/$s.json" > "$RES/$s-bench.txt" 2>&1; rc=$?; tail -5 "$RES/$s-bench.txt"
+      python3 .gpu/kprof.py "$RES/$s.csv" --segments > "$RES/$s.txt" 2>&1; head -60 "$RES/$s.txt"; gzip -f "$RES/$s.csv" ;;
     *) echo "unknown section $s"; rc=2 ;;
   esac
   echo "== section $s: rc=$rc, $(( $(date +%s) - t0 )) s"
