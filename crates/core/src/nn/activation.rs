@@ -13,8 +13,27 @@ pub enum Activation {
     Silu,
 }
 
+impl Activation {
+    /// The activation code of the fused kernels (`kernels/elementwise.cu`).
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    pub(crate) fn code(self) -> u32 {
+        match self {
+            Activation::GeluErf => 1,
+            Activation::GeluTanh => 2,
+            Activation::Silu => 3,
+        }
+    }
+}
+
 impl Module for Activation {
+    /// candle's unary op on the CPU; one vectorized pass of the fused kernel on CUDA.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        #[cfg(feature = "cuda")]
+        if super::fused::applies(super::fused::Kernel::BiasAct, x) && super::fused::kernel_dtype(x.dtype()) {
+            if let Some(y) = super::cuda_kernels::act(x, self.code())? {
+                return Ok(y);
+            }
+        }
         match self {
             Activation::GeluErf => x.gelu_erf(),
             Activation::GeluTanh => x.gelu(),

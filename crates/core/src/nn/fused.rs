@@ -35,10 +35,13 @@ pub enum Kernel {
     BiasAct = 64,
     /// RoPE with f32 tables and f32 math on bf16/f32 activations.
     Rope = 128,
+    /// bf16 linear as one cuBLASLt matmul: bias (+ GELU-tanh) in the epilogue, the fastest
+    /// heuristic candidate per shape (timed at the warm-up).
+    LtGemm = 256,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 8] = [
+    pub const ALL: [Kernel; 9] = [
         Kernel::FlashAttention,
         Kernel::Softmax,
         Kernel::LayerNorm,
@@ -47,6 +50,7 @@ impl Kernel {
         Kernel::GatedAdd,
         Kernel::BiasAct,
         Kernel::Rope,
+        Kernel::LtGemm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -59,6 +63,7 @@ impl Kernel {
             Kernel::GatedAdd => "gated_add",
             Kernel::BiasAct => "bias_act",
             Kernel::Rope => "rope",
+            Kernel::LtGemm => "lt_gemm",
         }
     }
 

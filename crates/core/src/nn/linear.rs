@@ -13,14 +13,34 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tens
     linear_act(x, weight, bias, None)
 }
 
-/// `act(x·Wᵀ + b)`: [`linear`] then `act` on the CPU; bias and activation in one pass after
-/// the GEMM on CUDA.
+/// `act(x·Wᵀ + b)`: [`linear`] then `act` on the CPU. On CUDA in bf16 with no activation or
+/// GELU-tanh, one cuBLASLt matmul with bias and activation in its epilogue
+/// ([`super::fused::Kernel::LtGemm`]); otherwise a GEMM and one fused bias + activation pass.
 pub fn linear_act(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, act: Option<Activation>) -> Result<Tensor> {
     let _p = profile::scope(Op::Linear, x);
     #[cfg(feature = "cuda")]
     if let Some(b) = bias {
         use super::fused::{self, Kernel};
         let dt = x.dtype();
+        let epilogue = match act {
+            None => Some(super::lt_gemm::Epilogue::Bias),
+            Some(Activation::GeluTanh) => Some(super::lt_gemm::Epilogue::GeluBias),
+            Some(_) => None,
+        };
+        if let Some(epilogue) = epilogue.filter(|_| {
+            fused::applies(Kernel::LtGemm, x)
+                && dt == candle_core::DType::BF16
+                && weight.dtype() == dt
+                && b.dtype() == dt
+                && weight.rank() == 2
+                && b.dims() == [weight.dims()[0]]
+        }) {
+            if let Some(y) =
+                super::lt_gemm::linear(&x.contiguous()?, &weight.contiguous()?, &b.contiguous()?, epilogue)?
+            {
+                return Ok(y);
+            }
+        }
         if fused::applies(Kernel::BiasAct, x)
             && fused::kernel_dtype(dt)
             && weight.dtype() == dt
@@ -28,12 +48,7 @@ pub fn linear_act(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, act: Optio
             && b.dims() == [weight.dim(0)?]
         {
             let y = candle_nn::Linear::new(weight.clone(), None).forward(x)?;
-            let code = match act {
-                None => 0,
-                Some(Activation::GeluErf) => 1,
-                Some(Activation::GeluTanh) => 2,
-                Some(Activation::Silu) => 3,
-            };
+            let code = act.map_or(0, Activation::code);
             return super::cuda_kernels::bias_act(&y.contiguous()?, &b.contiguous()?, code);
         }
     }

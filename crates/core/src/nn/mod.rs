@@ -13,13 +13,15 @@ pub mod attention;
 pub(crate) mod cuda_kernels;
 pub mod fused;
 pub mod linear;
+#[cfg(feature = "cuda")]
+pub(crate) mod lt_gemm;
 pub mod norm;
 pub mod patch;
 pub mod rope;
 pub mod timestep;
 
 pub use activation::Activation;
-pub use adaln::{gated_add, layer_norm_modulate, layer_norm_modulate_to, modulate};
+pub use adaln::{gated_add, layer_norm_modulate, layer_norm_modulate_to, modulate, residual_add};
 pub use attention::{attention, merge_heads, norm_rope_heads, split_heads, split_heads_lazy, KvCache};
 pub use linear::{linear, linear_act};
 pub use norm::{layer_norm, LayerNorm, RmsNorm};
