@@ -3,6 +3,7 @@
 //   modulate_*:   y = x · (1 + scale_g) + shift_g
 //   gated_add_*:  y = h + gate_g · v
 //   bias_act_*:   y = act(x + bias)       act: 0 none, 1 GELU (erf), 2 GELU (tanh), 3 SiLU
+//   act_*, add_f32_bf16: flat, 8 elements per thread (see below)
 // Row r belongs to group g = r / rows_per_group; a group row is read at `p + g * mod_ld + d`.
 // Launch: grid (rows, ceil(D / blockDim.x)).
 // rope_*: RoPE of x [BH, N, d] (contiguous) with f32 cos/sin tables [N, d/2]; pairing 0 = halves
@@ -162,6 +163,41 @@ EW_ENTRIES(bf16, __nv_bfloat16)
 extern "C" __global__ void gated_add_f32_bf16(const float* h, const float* gate, const __nv_bfloat16* v, float* y,
                                               uint32_t d, uint32_t rows_per_group, uint64_t mod_ld) {
   gated_add<float, __nv_bfloat16>(h, gate, v, y, d, rows_per_group, mod_ld);
+}
+
+// act_*: y = act(x) over n contiguous elements (no bias), 8 per thread (one 16-byte load for
+// bf16; a multiple of 8 and 16-byte aligned, checked by the caller).
+template <typename T>
+__device__ __forceinline__ void act8(const T* __restrict__ x, T* __restrict__ y, uint64_t n, uint32_t act) {
+  const uint64_t i = ((uint64_t)blockIdx.x * blockDim.x + threadIdx.x) * 8;
+  if (i >= n) return;
+  T v[8];
+  *reinterpret_cast<uint4*>(v) = *reinterpret_cast<const uint4*>(x + i);
+  if (sizeof(T) == 4) *reinterpret_cast<uint4*>(v + 4) = *reinterpret_cast<const uint4*>(x + i + 4);
+#pragma unroll
+  for (int e = 0; e < 8; ++e) v[e] = from_f<T>(act_f(to_f(v[e]), act));
+  *reinterpret_cast<uint4*>(y + i) = *reinterpret_cast<const uint4*>(v);
+  if (sizeof(T) == 4) *reinterpret_cast<uint4*>(y + i + 4) = *reinterpret_cast<const uint4*>(v + 4);
+}
+extern "C" __global__ void act_f32(const float* x, float* y, uint64_t n, uint32_t act) { act8<float>(x, y, n, act); }
+extern "C" __global__ void act_bf16(const __nv_bfloat16* x, __nv_bfloat16* y, uint64_t n, uint32_t act) {
+  act8<__nv_bfloat16>(x, y, n, act);
+}
+
+// add_f32_bf16: y = h + v, f32 stream h, bf16 sub-layer output v (an ungated residual), 8
+// elements per thread (n a multiple of 8, 16-byte aligned, checked by the caller).
+extern "C" __global__ void add_f32_bf16(const float* h, const __nv_bfloat16* v, float* y, uint64_t n) {
+  const uint64_t i = ((uint64_t)blockIdx.x * blockDim.x + threadIdx.x) * 8;
+  if (i >= n) return;
+  float a[8];
+  __nv_bfloat16 b[8];
+  *reinterpret_cast<float4*>(a) = *reinterpret_cast<const float4*>(h + i);
+  *reinterpret_cast<float4*>(a + 4) = *reinterpret_cast<const float4*>(h + i + 4);
+  *reinterpret_cast<uint4*>(b) = *reinterpret_cast<const uint4*>(v + i);
+#pragma unroll
+  for (int e = 0; e < 8; ++e) a[e] += __bfloat162float(b[e]);
+  *reinterpret_cast<float4*>(y + i) = *reinterpret_cast<const float4*>(a);
+  *reinterpret_cast<float4*>(y + i + 4) = *reinterpret_cast<const float4*>(a + 4);
 }
 
 // Keeps the GPU busy for `ns` nanoseconds (one thread): queued in front of a region so that the

@@ -133,11 +133,108 @@ __device__ __forceinline__ void rms_norm_rows_warp(const T* __restrict__ x, T* _
 
 }  // namespace
 
+// ---------------------------------------------------------------------------------------------
+// Vectorized variants (`*_v8`): each thread owns runs of 8 consecutive channels, read and written
+// 16 bytes at a time (bf16) or 2 × 16 bytes (f32), so a row costs D/8 memory instructions instead
+// of D. They need D % 8 == 0 and 16-byte aligned rows, weights and modulation rows (checked by
+// the launcher, which otherwise takes the scalar kernels above). Same math, same rounding.
+namespace {
+constexpr int V8_MAX_RUNS = MAX_PER_THREAD / 8;  // D <= 128 * 8 * 4 = 4096
+
+__device__ __forceinline__ void load8(const float* __restrict__ p, float* v) {
+  const float4 a = *reinterpret_cast<const float4*>(p), b = *reinterpret_cast<const float4*>(p + 4);
+  v[0] = a.x, v[1] = a.y, v[2] = a.z, v[3] = a.w, v[4] = b.x, v[5] = b.y, v[6] = b.z, v[7] = b.w;
+}
+__device__ __forceinline__ void load8(const __nv_bfloat16* __restrict__ p, float* v) {
+  const uint4 u = *reinterpret_cast<const uint4*>(p);
+  const __nv_bfloat162* h = reinterpret_cast<const __nv_bfloat162*>(&u);
+#pragma unroll
+  for (int k = 0; k < 4; ++k) {
+    const float2 f = __bfloat1622float2(h[k]);
+    v[2 * k] = f.x, v[2 * k + 1] = f.y;
+  }
+}
+__device__ __forceinline__ void store8(float* __restrict__ p, const float* v) {
+  *reinterpret_cast<float4*>(p) = make_float4(v[0], v[1], v[2], v[3]);
+  *reinterpret_cast<float4*>(p + 4) = make_float4(v[4], v[5], v[6], v[7]);
+}
+__device__ __forceinline__ void store8(__nv_bfloat16* __restrict__ p, const float* v) {
+  uint4 u;
+  __nv_bfloat162* h = reinterpret_cast<__nv_bfloat162*>(&u);
+#pragma unroll
+  for (int k = 0; k < 4; ++k) h[k] = __floats2bfloat162_rn(v[2 * k], v[2 * k + 1]);
+  *reinterpret_cast<uint4*>(p) = u;
+}
+
+template <typename T, typename O>
+__device__ __forceinline__ void layer_norm_row_v8(const T* __restrict__ x, O* __restrict__ y, const T* __restrict__ w,
+                                                  const T* __restrict__ b, const T* __restrict__ shift,
+                                                  const T* __restrict__ scale, uint32_t d, uint32_t rows_per_group,
+                                                  uint64_t mod_ld, uint32_t flags, float eps) {
+  __shared__ float red[THREADS / 32];
+  const uint64_t row = blockIdx.x;
+  const uint32_t runs = d / 8;
+  const T* xr = x + row * d;
+  float v[V8_MAX_RUNS][8];
+  float s = 0.f;
+#pragma unroll
+  for (int i = 0; i < V8_MAX_RUNS; ++i) {
+    const uint32_t r = threadIdx.x + i * THREADS;
+    if (r < runs) {
+      load8(xr + r * 8, v[i]);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) s += v[i][e];
+    }
+  }
+  const float mean = block_sum(s, red) / (float)d;
+  float ss = 0.f;
+#pragma unroll
+  for (int i = 0; i < V8_MAX_RUNS; ++i) {
+    if (threadIdx.x + i * THREADS < runs) {
+#pragma unroll
+      for (int e = 0; e < 8; ++e) {
+        v[i][e] -= mean;
+        ss += v[i][e] * v[i][e];
+      }
+    }
+  }
+  const float denom = sqrtf(block_sum(ss, red) / (float)d + eps);
+  const uint64_t grp = row / rows_per_group;
+  O* yr = y + row * d;
+#pragma unroll
+  for (int i = 0; i < V8_MAX_RUNS; ++i) {
+    const uint32_t r = threadIdx.x + i * THREADS;
+    if (r >= runs) continue;
+    float o[8], p[8], q[8];
+#pragma unroll
+    for (int e = 0; e < 8; ++e) o[e] = v[i][e] / denom;
+    if (flags & 1u) {
+      load8(w + r * 8, p);
+      load8(b + r * 8, q);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) o[e] = o[e] * p[e] + q[e];
+    }
+    if (flags & 2u) {
+      load8(scale + grp * mod_ld + r * 8, p);
+      load8(shift + grp * mod_ld + r * 8, q);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) o[e] = o[e] * (1.f + p[e]) + q[e];
+    }
+    store8(yr + r * 8, o);
+  }
+}
+}  // namespace
+
 #define LN_ENTRY(NAME, T, O)                                                                                      \
   extern "C" __global__ void __launch_bounds__(THREADS)                                                           \
       NAME(const T* x, O* y, const T* w, const T* b, const T* shift, const T* scale, uint32_t d,                  \
            uint32_t rows_per_group, uint64_t mod_ld, uint32_t flags, float eps) {                                 \
     layer_norm_row<T, O>(x, y, w, b, shift, scale, d, rows_per_group, mod_ld, flags, eps);                        \
+  }                                                                                                               \
+  extern "C" __global__ void __launch_bounds__(THREADS)                                                           \
+      NAME##_v8(const T* x, O* y, const T* w, const T* b, const T* shift, const T* scale, uint32_t d,             \
+                uint32_t rows_per_group, uint64_t mod_ld, uint32_t flags, float eps) {                            \
+    layer_norm_row_v8<T, O>(x, y, w, b, shift, scale, d, rows_per_group, mod_ld, flags, eps);                     \
   }
 LN_ENTRY(layer_norm_f32, float, float)
 LN_ENTRY(layer_norm_bf16, __nv_bfloat16, __nv_bfloat16)
@@ -253,11 +350,92 @@ __device__ __forceinline__ void qk_norm_rope_row(const T* __restrict__ x, T* __r
 }
 }  // namespace
 
+// qk_norm_rope_*_v8: the same computation with each thread owning runs of 8 consecutive channels
+// (d/8 consecutive lanes per head; RMS per head by a shuffle over those lanes, halves-RoPE
+// partners L/2 lanes apart, interleaved pairs inside a run). Needs H·d <= 4096 and 16-byte
+// aligned x, w and tables (checked by the launcher).
+namespace {
+template <typename T, typename W>
+__device__ __forceinline__ void qk_norm_rope_row_v8(const T* __restrict__ x, T* __restrict__ y,
+                                                    const W* __restrict__ w, const float* __restrict__ cos_t,
+                                                    const float* __restrict__ sin_t, uint32_t n_tokens,
+                                                    uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope,
+                                                    float eps) {
+  __shared__ float red[THREADS / 32];
+  const uint64_t row = blockIdx.x;
+  const uint32_t tok = (uint32_t)(row % n_tokens);
+  const uint32_t lanes = d / 8, runs = heads * lanes, half = d / 2;
+  const uint64_t base = row * (uint64_t)heads * d;
+  float v[V8_MAX_RUNS][8];
+  float ss[V8_MAX_RUNS];
+  float tot = 0.f;
+#pragma unroll
+  for (int i = 0; i < V8_MAX_RUNS; ++i) {
+    const uint32_t r = threadIdx.x + i * THREADS;
+    ss[i] = 0.f;
+    if (r < runs) {
+      load8(x + base + r * 8, v[i]);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) ss[i] += v[i][e] * v[i][e];
+    } else {
+#pragma unroll
+      for (int e = 0; e < 8; ++e) v[i][e] = 0.f;
+    }
+    tot += ss[i];
+  }
+  float r_all = 0.f;
+  if (full_width) r_all = rsqrtf(block_sum(tot, red) / (float)(heads * d) + eps);
+#pragma unroll
+  for (int i = 0; i < V8_MAX_RUNS; ++i) {
+    const uint32_t r = threadIdx.x + i * THREADS;
+    const bool active = r < runs;
+    float hs = ss[i];  // every lane takes part in the shuffles, active or not
+    for (uint32_t o = lanes / 2; o > 0; o >>= 1) hs += __shfl_xor_sync(0xffffffff, hs, o);
+    const uint32_t head = r / lanes, cb = (r % lanes) * 8;
+    const float rn = full_width ? r_all : rsqrtf(hs / (float)d + eps);
+    float wv[8] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+    if (active) load8(w + (full_width ? head * d + cb : cb), wv);
+#pragma unroll
+    for (int e = 0; e < 8; ++e) v[i][e] = v[i][e] * rn * wv[e];
+    if (rope == 1) {
+      float p[8];
+#pragma unroll
+      for (int e = 0; e < 8; ++e) p[e] = __shfl_xor_sync(0xffffffff, v[i][e], lanes / 2);
+      if (active) {
+        float cs[8], sn[8];
+        const uint64_t t0 = (uint64_t)tok * half + cb % half;
+        load8(cos_t + t0, cs);
+        load8(sin_t + t0, sn);
+        const bool lower = cb < half;
+#pragma unroll
+        for (int e = 0; e < 8; ++e) v[i][e] = lower ? v[i][e] * cs[e] - p[e] * sn[e] : p[e] * sn[e] + v[i][e] * cs[e];
+      }
+    } else if (rope == 2 && active) {
+      const uint64_t t0 = (uint64_t)tok * half + cb / 2;
+      const float4 c4 = *reinterpret_cast<const float4*>(cos_t + t0), s4 = *reinterpret_cast<const float4*>(sin_t + t0);
+      const float cs[4] = {c4.x, c4.y, c4.z, c4.w}, sn[4] = {s4.x, s4.y, s4.z, s4.w};
+#pragma unroll
+      for (int k = 0; k < 4; ++k) {
+        const float a = v[i][2 * k], b = v[i][2 * k + 1];
+        v[i][2 * k] = a * cs[k] - b * sn[k];
+        v[i][2 * k + 1] = a * sn[k] + b * cs[k];
+      }
+    }
+    if (active) store8(y + base + r * 8, v[i]);
+  }
+}
+}  // namespace
+
 #define QK_ENTRY(NAME, T, W)                                                                                       \
   extern "C" __global__ void __launch_bounds__(THREADS)                                                            \
       NAME(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint32_t n_tokens, uint32_t heads, \
            uint32_t d, uint32_t full_width, uint32_t rope, float eps) {                                            \
     qk_norm_rope_row<T, W>(x, y, w, cos_t, sin_t, n_tokens, heads, d, full_width, rope, eps);                      \
+  }                                                                                                                \
+  extern "C" __global__ void __launch_bounds__(THREADS)                                                            \
+      NAME##_v8(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint32_t n_tokens,            \
+                uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope, float eps) {                       \
+    qk_norm_rope_row_v8<T, W>(x, y, w, cos_t, sin_t, n_tokens, heads, d, full_width, rope, eps);                   \
   }
 QK_ENTRY(qk_norm_rope_f32_f32, float, float)
 QK_ENTRY(qk_norm_rope_bf16_f32, __nv_bfloat16, float)

@@ -6,11 +6,11 @@
 //! accumulates in f32 (candle's fused kernel); RoPE rotates in f32 with f64-derived tables;
 //! the matmuls and attention run in the compute dtype (logits and softmax in f32).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
-    attention, gated_add, layer_norm_modulate_to, merge_heads, norm_rope_heads, split_heads_lazy, Activation, KvCache,
-    LayerNorm, RmsNorm, RopeTable,
+    attention, gated_add, layer_norm_modulate_to, merge_heads, norm_rope_heads, residual_add, split_heads_lazy,
+    Activation, KvCache, LayerNorm, RmsNorm, RopeTable,
 };
 
 #[cfg(test)]
@@ -234,8 +234,8 @@ impl Block {
         let h = gated_add(&h, m.gate_attn(), &grouped(&y, groups)?)?; // y cast to the f32 stream inside
                                                                       // spec §3 step 6 (cross-attention, no gate)
         let flat = ungrouped(&h)?;
-        let c = self.cross_attn.forward(&self.norm3.forward(&flat)?, context)?;
-        let h = grouped(&(flat + c.to_dtype(STREAM_DTYPE)?)?, groups)?;
+        let c = self.cross_attn.forward(&self.norm3.forward_to(&flat, self.cross_attn.q.dtype())?, context)?;
+        let h = grouped(&residual_add(&flat, &c)?, groups)?;
         // spec §3 step 7 (FFN)
         let z = ungrouped(&layer_norm_modulate_to(&h, m.shift_ffn(), m.scale_ffn(), self.eps, self.ffn.fc0.dtype())?)?;
         let f = self.ffn.forward(&z)?;

@@ -6,7 +6,7 @@
 //! to the weight dtype by the linear layers.
 
 use candle_core::{Module, Result, Tensor};
-use wamachine_core::nn::{attention, gated_add, layer_norm, layer_norm_modulate_to, merge_heads};
+use wamachine_core::nn::{attention, gated_add, layer_norm, layer_norm_modulate_to, merge_heads, residual_add};
 
 use crate::action_expert::ActionBlock;
 use crate::condition::Condition;
@@ -108,9 +108,9 @@ impl CoupledGroup<'_> {
         tap.record(l, Probe::ActionPostAttn, &action)?;
         tap.record(l, Probe::UndPostAttn, &und)?;
         // spec §5 step 5 (video cross-attention to the cached text K/V)
-        let y = self.video.norm3.forward(&video)?;
+        let y = self.video.norm3.forward_to(&video, self.video.cross_attn.dtype())?;
         let cross = self.video.cross_attn.forward(&y, cond.text().cross_kv(l)?, l, tap)?;
-        let video = (&video + cross.to_dtype(video.dtype())?)?;
+        let video = residual_add(&video, &cross)?;
         tap.record(l, Probe::VideoPostCross, &video)?;
         // spec §5 step 6 (FFNs)
         let fv = self.video.ffn.forward(&layer_norm_modulate_to(&video, &mv[3], &mv[4], eps_v, wdt)?)?;

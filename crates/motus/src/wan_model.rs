@@ -209,6 +209,11 @@ impl CrossAttention {
         })
     }
 
+    /// The compute dtype (of the projections' weights).
+    pub(crate) fn dtype(&self) -> DType {
+        self.q.weight().dtype()
+    }
+
     /// `k = split(RMS(W_k C + b))`, `v = split(W_v C + b)` `[B, heads, text_len, d]`: invariant
     /// over a replan, built once by [`Motus::text_context`](crate::Motus::text_context).
     pub(crate) fn kv(&self, context: &Tensor) -> Result<KvCache> {

@@ -62,6 +62,19 @@ pub fn gated_add(h: &Tensor, gate: &Tensor, y: &Tensor) -> Result<Tensor> {
     h + y.to_dtype(h.dtype())?.broadcast_mul(gate)?
 }
 
+/// `h + y`, `y` cast to `h`'s dtype first (an ungated residual; on CUDA an f32 stream takes a
+/// bf16 `y` in one pass, without a cast kernel).
+pub fn residual_add(h: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let _p = profile::scope(Op::Residual, h);
+    #[cfg(feature = "cuda")]
+    if fused::applies(Kernel::GatedAdd, h) {
+        if let Some(out) = super::cuda_kernels::add_f32_bf16(h, y)? {
+            return Ok(out);
+        }
+    }
+    h + y.to_dtype(h.dtype())?
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

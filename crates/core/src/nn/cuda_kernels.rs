@@ -116,7 +116,15 @@ fn layer_norm_t<T: CudaDType + DeviceRepr, O: CudaDType + DeviceRepr>(
     };
     let flags = u32::from(affine.is_some()) | (u32::from(modulation.is_some()) << 1);
     let mut out = unsafe { dev.alloc::<O>(rows * d)? };
-    let f = dev.get_or_load_custom_func(name, NORM_MODULE, NORM_PTX)?;
+    // the vectorized kernel reads runs of 8 elements: every row it reads must start 16-byte aligned
+    let bytes = std::mem::size_of::<T>();
+    let aligned = |l: &Layout| (l.start_offset() * bytes) % 16 == 0;
+    let v8 = d % 8 == 0
+        && aligned(xl)
+        && aff.as_ref().is_none_or(|((_, wl), (_, bl))| aligned(wl) && aligned(bl))
+        && md.as_ref().is_none_or(|((_, shl), (_, scl), g)| aligned(shl) && aligned(scl) && (g.group_stride * bytes) % 16 == 0);
+    let name = if v8 { format!("{name}_v8") } else { name.to_string() };
+    let f = dev.get_or_load_custom_func(&name, NORM_MODULE, NORM_PTX)?;
     let (d32, eps32) = (d as u32, eps as f32);
     let mut b = f.builder();
     b.arg(&xv).arg(&mut out).arg(&wv).arg(&bv).arg(&shv).arg(&scv).arg(&d32).arg(&rpg).arg(&ld).arg(&flags).arg(&eps32);
@@ -250,6 +258,58 @@ fn bias_act_t<T: CudaDType + DeviceRepr>(x: &Tensor, bias: &Tensor, act: u32) ->
     b.arg(&xv).arg(&bv).arg(&mut out).arg(&d32).arg(&act);
     unsafe { b.launch(grid_rows_cols(rows, d, 256)) }.w()?;
     Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// Whether `t` (contiguous) can be read 16 bytes at a time in runs of 8 elements.
+fn flat8(t: &Tensor) -> bool {
+    let bytes = t.dtype().size_in_bytes();
+    t.is_contiguous() && t.elem_count() % 8 == 0 && (t.layout().start_offset() * bytes) % 16 == 0
+}
+
+fn flat_grid(n: usize) -> LaunchConfig {
+    LaunchConfig { grid_dim: ((n / 8).div_ceil(256) as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 }
+}
+
+/// `act(x)` elementwise (`act` as in [`bias_act`]); `None` when `x` is not contiguous in runs of 8.
+pub(crate) fn act(x: &Tensor, act: u32) -> Result<Option<Tensor>> {
+    if !flat8(x) {
+        return Ok(None);
+    }
+    by_dtype!(x.dtype(), act_t(x, act)).map(Some)
+}
+
+fn act_t<T: CudaDType + DeviceRepr>(x: &Tensor, act: u32) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let n = x.elem_count();
+    let (xs, xl) = x.storage_and_layout();
+    let xv = view::<T>(&xs, xl)?;
+    let mut out = unsafe { dev.alloc::<T>(n)? };
+    let f = dev.get_or_load_custom_func(&format!("act_{}", suffix(x.dtype())?), ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let n64 = n as u64;
+    let mut b = f.builder();
+    b.arg(&xv).arg(&mut out).arg(&n64).arg(&act);
+    unsafe { b.launch(flat_grid(n)) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `h + y` for an f32 `h` and a bf16 `y` of one shape; `None` when either is not contiguous in
+/// runs of 8.
+pub(crate) fn add_f32_bf16(h: &Tensor, y: &Tensor) -> Result<Option<Tensor>> {
+    if h.dtype() != DType::F32 || y.dtype() != DType::BF16 || h.dims() != y.dims() || !flat8(h) || !flat8(y) {
+        return Ok(None);
+    }
+    let dev = cuda_device(h)?;
+    let n = h.elem_count();
+    let (hs, hl) = h.storage_and_layout();
+    let (ys, yl) = y.storage_and_layout();
+    let (hv, yv) = (view::<f32>(&hs, hl)?, view::<bf16>(&ys, yl)?);
+    let mut out = unsafe { dev.alloc::<f32>(n)? };
+    let f = dev.get_or_load_custom_func("add_f32_bf16", ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let n64 = n as u64;
+    let mut b = f.builder();
+    b.arg(&hv).arg(&yv).arg(&mut out).arg(&n64);
+    unsafe { b.launch(flat_grid(n)) }.w()?;
+    Ok(Some(wrap(out, &dev, h.shape().clone())))
 }
 
 /// RoPE of `x` `[.., N, d]` (contiguous) with f32 `cos`/`sin` `[N, d/2]` (contiguous);
@@ -413,7 +473,14 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
         None => (None, None),
     };
     let mut out = unsafe { dev.alloc::<T>(b * n * c)? };
-    let f = dev.get_or_load_custom_func(name, NORM_MODULE, NORM_PTX)?;
+    // the vectorized kernel: runs of 8 channels, 16-byte aligned rows, weights and tables
+    let aligned = |l: &Layout, bytes: usize| (l.start_offset() * bytes) % 16 == 0;
+    let v8 = c <= MAX_NORM_DIM
+        && aligned(xl, std::mem::size_of::<T>())
+        && aligned(wl, std::mem::size_of::<W>())
+        && tables.as_ref().is_none_or(|((_, cl), (_, sl))| aligned(cl, 4) && aligned(sl, 4));
+    let name = if v8 { format!("{name}_v8") } else { name.to_string() };
+    let f = dev.get_or_load_custom_func(&name, NORM_MODULE, NORM_PTX)?;
     let full = u32::from(w.elem_count() == c && heads > 1);
     let mode = match rope {
         None => 0u32,

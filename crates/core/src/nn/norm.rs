@@ -105,6 +105,17 @@ impl LayerNorm {
     }
 }
 
+impl LayerNorm {
+    /// [`Module::forward`] with the result in `dtype` (an f32 stream normed straight into a
+    /// bf16 GEMM input: one kernel on CUDA, no cast pass).
+    pub fn forward_to(&self, x: &Tensor, dtype: DType) -> Result<Tensor> {
+        if let Some(y) = fused_layer_norm(x, self.eps, self.affine.as_ref().map(|(w, b)| (w, b)), None, dtype)? {
+            return Ok(y);
+        }
+        self.forward(x)?.to_dtype(dtype)
+    }
+}
+
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let Some(y) = fused_layer_norm(x, self.eps, self.affine.as_ref().map(|(w, b)| (w, b)), None, x.dtype())? {
