@@ -387,7 +387,17 @@ mod gpu {
         kernels: Vec<Kernel>,
     }
 
+    /// `f` with the cuBLASLt linear off: the GEMM + bias-kernel path it replaces.
+    fn without_lt(f: impl FnOnce() -> candle_core::Result<Tensor>) -> candle_core::Result<Tensor> {
+        let on = fused::is_enabled(Kernel::LtGemm);
+        fused::set_enabled(Kernel::LtGemm, false);
+        let r = f();
+        fused::set_enabled(Kernel::LtGemm, on);
+        r
+    }
+
     fn kernels(dev: &Device) -> Result<(Vec<Value>, Vec<Kernel>)> {
+        use candle_core::Module;
         use wamachine_core::nn::{self as nn, RopeAxis, RopeFreqs, RopePairing, RopeTable};
         println!(
             "\n== fused kernels: GPU vs CPU f32 reference (same bf16-rounded inputs), GPU time fused vs candle ops"
@@ -606,16 +616,64 @@ mod gpu {
             cases.push(Case {
                 name: "linear+bias bf16 [294,3072]x[14336]".into(),
                 tol: 1.5e-2,
-                gpu: Box::new(move || nn::linear(&xg1, &wg1, Some(&bg1))),
+                gpu: Box::new(move || without_lt(|| nn::linear(&xg1, &wg1, Some(&bg1)))),
                 cpu: Box::new(move || nn::linear(&xc1, &wc1, Some(&bc1))),
                 kernels: vec![Kernel::BiasAct],
             });
             cases.push(Case {
                 name: "linear+bias+gelu_tanh bf16 [294,3072]x[14336]".into(),
                 tol: 1.5e-2,
-                gpu: Box::new(move || nn::linear_act(&xg, &wg, Some(&bg), Some(nn::Activation::GeluTanh))),
+                gpu: Box::new(move || {
+                    without_lt(|| nn::linear_act(&xg, &wg, Some(&bg), Some(nn::Activation::GeluTanh)))
+                }),
                 cpu: Box::new(move || nn::linear_act(&xc, &wc, Some(&bc), Some(nn::Activation::GeluTanh))),
                 kernels: vec![Kernel::BiasAct],
+            });
+        }
+        // the flat elementwise kernels: GELU-erf without bias (Cosmos MLP), the ungated f32 + bf16
+        // residual (Wan cross-attention)
+        {
+            let (xg, xc) = pair(&mut rng, (1764, 8192), bf, dev)?;
+            cases.push(Case {
+                name: "act gelu_erf bf16 [1764,8192]".into(),
+                tol: 1e-2,
+                gpu: Box::new(move || nn::Activation::GeluErf.forward(&xg)),
+                cpu: Box::new(move || nn::Activation::GeluErf.forward(&xc)),
+                kernels: vec![Kernel::BiasAct],
+            });
+            let (hg, hc) = pair(&mut rng, (1, 294, 3072), DType::F32, dev)?;
+            let (yg, yc) = pair(&mut rng, (1, 294, 3072), bf, dev)?;
+            cases.push(Case {
+                name: "residual add f32 + bf16 [294,3072]".into(),
+                tol: 1e-5,
+                gpu: Box::new(move || nn::residual_add(&hg, &yg)),
+                cpu: Box::new(move || nn::residual_add(&hc, &yc)),
+                kernels: vec![Kernel::GatedAdd],
+            });
+        }
+        // cuBLASLt (bias / GELU-tanh epilogue, timed candidates) against GEMM + bias kernel, at
+        // the DiTs' linear shapes: "candle ms" here is the GEMM + fused bias path
+        for (m, k, n, gelu) in [
+            (294usize, 3072usize, 3072usize, false),
+            (294, 3072, 14336, true),
+            (294, 14336, 3072, false),
+            (32, 1024, 1024, false),
+            (360, 3072, 3072, false),
+            (1764, 2048, 2048, false),
+            (1764, 2048, 8192, true),
+        ] {
+            let (xg, xc) = pair(&mut rng, (1, m, k), bf, dev)?;
+            let (wg, wc) = pair(&mut rng, (n, k), bf, dev)?;
+            let s = 1.0 / (k as f64).sqrt();
+            let (wg, wc) = (wg.affine(s, 0.0)?, wc.affine(s, 0.0)?.to_dtype(bf)?.to_dtype(DType::F32)?);
+            let (bg, bc) = pair(&mut rng, n, bf, dev)?;
+            let act = gelu.then_some(nn::Activation::GeluTanh);
+            cases.push(Case {
+                name: format!("lt_gemm {}[{m},{k}]x[{n}]", if gelu { "gelu " } else { "" }),
+                tol: 1.5e-2,
+                gpu: Box::new(move || nn::linear_act(&xg, &wg, Some(&bg), act)),
+                cpu: Box::new(move || nn::linear_act(&xc, &wc, Some(&bc), act)),
+                kernels: vec![Kernel::LtGemm],
             });
         }
         // RoPE: Wan interleaved (3-D grid 3×7×14) and Cosmos halves (9×14×14)

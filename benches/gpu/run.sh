@@ -16,6 +16,8 @@
 #   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off (finding 1)
 #   eager_<m>      --mode native --replans 20 --no-cuda-graphs (block segments eager: the
 #                  CUDA-graph A/B; Fast-WAM and Motus replay their segments as graphs by default)
+#   nolt_<m>       --mode native --replans 20 with the cuBLASLt GEMMs off (WAMACHINE_FUSED without
+#                  lt_gemm): the A/B of the epilogue-fused, candidate-timed GEMMs
 #   concurrent_<m> --mode stateful, forced rates, prefix on the episode worker thread (its own
 #                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
 #   kprof_<m>      CUPTI kernel trace (libkernelprof.so) of --mode stateful --replans 12, forced
@@ -45,6 +47,7 @@ declare -A EST=( [kernels]=30 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
                  [stateful_cosmos]=30 [stateful_fastwam]=55 [stateful_motus]=55
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
+                 [nolt_cosmos]=25 [nolt_fastwam]=35 [nolt_motus]=35
                  [kprof_cosmos]=40 [kprof_fastwam]=50 [kprof_motus]=50
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
 all="kernels gemm guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
@@ -83,6 +86,9 @@ for s in $sections; do
     stateful_*) m=${s#stateful_}; bench "$s" --model "$m" --mode stateful --replans 50 ${FORCE[$m]}; rc=$? ;;
     natural_*) m=${s#natural_}; bench "$s" --model "$m" --mode stateful --replans 50; rc=$? ;;
     nocache_*) m=${s#nocache_}; WAMACHINE_PARAM_CACHE=0 bench "$s" --model "$m" --mode native --replans 10; rc=$? ;;
+    # the cuBLASLt A/B: native with lt_gemm off (GEMM + fused bias kernel, as before it)
+    nolt_*) m=${s#nolt_}; nolt=$(echo "${WAMACHINE_FUSED:-attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope}" | tr , '\n' | grep -vx lt_gemm | paste -sd,)
+      WAMACHINE_FUSED="$nolt" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
     eager_*) m=${s#eager_}; bench "$s" --model "$m" --mode native --replans 20 --no-cuda-graphs; rc=$? ;;
     # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
     # each prefix and delay the next replan (run 2 measured that delay as O2A)
