@@ -122,7 +122,9 @@ fn layer_norm_t<T: CudaDType + DeviceRepr, O: CudaDType + DeviceRepr>(
     let v8 = d % 8 == 0
         && aligned(xl)
         && aff.as_ref().is_none_or(|((_, wl), (_, bl))| aligned(wl) && aligned(bl))
-        && md.as_ref().is_none_or(|((_, shl), (_, scl), g)| aligned(shl) && aligned(scl) && (g.group_stride * bytes) % 16 == 0);
+        && md
+            .as_ref()
+            .is_none_or(|((_, shl), (_, scl), g)| aligned(shl) && aligned(scl) && (g.group_stride * bytes) % 16 == 0);
     let name = if v8 { format!("{name}_v8") } else { name.to_string() };
     let f = dev.get_or_load_custom_func(&name, NORM_MODULE, NORM_PTX)?;
     let (d32, eps32) = (d as u32, eps as f32);
