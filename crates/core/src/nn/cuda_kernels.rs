@@ -118,13 +118,13 @@ fn layer_norm_t<T: CudaDType + DeviceRepr, O: CudaDType + DeviceRepr>(
     let mut out = unsafe { dev.alloc::<O>(rows * d)? };
     // the vectorized kernel reads runs of 8 elements: every row it reads must start 16-byte aligned
     let bytes = std::mem::size_of::<T>();
-    let aligned = |l: &Layout| (l.start_offset() * bytes) % 16 == 0;
+    let aligned = |l: &Layout| (l.start_offset() * bytes).is_multiple_of(16);
     let v8 = d % 8 == 0
         && aligned(xl)
         && aff.as_ref().is_none_or(|((_, wl), (_, bl))| aligned(wl) && aligned(bl))
-        && md
-            .as_ref()
-            .is_none_or(|((_, shl), (_, scl), g)| aligned(shl) && aligned(scl) && (g.group_stride * bytes) % 16 == 0);
+        && md.as_ref().is_none_or(|((_, shl), (_, scl), g)| {
+            aligned(shl) && aligned(scl) && (g.group_stride * bytes).is_multiple_of(16)
+        });
     let name = if v8 { format!("{name}_v8") } else { name.to_string() };
     let f = dev.get_or_load_custom_func(&name, NORM_MODULE, NORM_PTX)?;
     let (d32, eps32) = (d as u32, eps as f32);
@@ -265,7 +265,7 @@ fn bias_act_t<T: CudaDType + DeviceRepr>(x: &Tensor, bias: &Tensor, act: u32) ->
 /// Whether `t` (contiguous) can be read 16 bytes at a time in runs of 8 elements.
 fn flat8(t: &Tensor) -> bool {
     let bytes = t.dtype().size_in_bytes();
-    t.is_contiguous() && t.elem_count() % 8 == 0 && (t.layout().start_offset() * bytes) % 16 == 0
+    t.is_contiguous() && t.elem_count().is_multiple_of(8) && (t.layout().start_offset() * bytes).is_multiple_of(16)
 }
 
 fn flat_grid(n: usize) -> LaunchConfig {
@@ -476,7 +476,7 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
     };
     let mut out = unsafe { dev.alloc::<T>(b * n * c)? };
     // the vectorized kernel: runs of 8 channels, 16-byte aligned rows, weights and tables
-    let aligned = |l: &Layout, bytes: usize| (l.start_offset() * bytes) % 16 == 0;
+    let aligned = |l: &Layout, bytes: usize| (l.start_offset() * bytes).is_multiple_of(16);
     let v8 = c <= MAX_NORM_DIM
         && aligned(xl, std::mem::size_of::<T>())
         && aligned(wl, std::mem::size_of::<W>())

@@ -261,14 +261,14 @@ pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, epilogue: Epilogue) -> 
     let mut guard = state().lock().map_err(|_| candle_core::Error::Msg("lt_gemm: poisoned".into()))?;
     let st = &mut *guard;
     let tid = std::thread::current().id();
-    if !st.threads.contains_key(&tid) {
+    if let std::collections::hash_map::Entry::Vacant(slot) = st.threads.entry(tid) {
         if in_capture {
             return Ok(None);
         }
         let handle = lt::create_handle().map_err(|x| lt_err("handle", &shape, x))?;
         let buffer = unsafe { dev.alloc::<u8>(WORKSPACE_BYTES) }?;
         let workspace = buffer.device_ptr(&stream).0;
-        st.threads.insert(tid, ThreadLt { handle, _workspace: buffer, workspace });
+        slot.insert(ThreadLt { handle, _workspace: buffer, workspace });
     }
     let lt = &st.threads[&tid];
     if let std::collections::hash_map::Entry::Vacant(e) = st.plans.entry(shape) {
