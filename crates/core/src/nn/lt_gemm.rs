@@ -45,6 +45,8 @@ const WORKSPACE_BYTES: usize = 32 << 20;
 /// Heuristic candidates timed per shape.
 const CANDIDATES: usize = 16;
 const TIMED_RUNS: usize = 3;
+/// cuBLASLt's default `CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_*_BYTES`.
+const OPERAND_ALIGN: u64 = 256;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct Shape {
@@ -241,8 +243,8 @@ fn capturing(stream: &candle_core::cuda_backend::cudarc::driver::CudaStream) -> 
 }
 
 /// `act(x·Wᵀ + b)` for contiguous bf16 `x [.., K]`, `w [N, K]`, `b [N]`; `None` when this
-/// thread has no workspace yet and the stream is capturing (the caller's GEMM + bias kernel
-/// runs instead).
+/// thread has no workspace yet and the stream is capturing, or an operand is not 256-byte
+/// aligned (the caller's GEMM + bias kernel runs instead).
 pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, epilogue: Epilogue) -> Result<Option<Tensor>> {
     let Device::Cuda(dev) = x.device() else { bail!("lt_gemm: not a CUDA tensor") };
     for (name, t) in [("x", x), ("weight", w), ("bias", b)] {
@@ -292,6 +294,11 @@ pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, epilogue: Epilogue) -> 
     };
     let ops =
         Operands { w: slice(&ws, wl)?, x: slice(&xs, xl)?, bias: slice(&bs, bl)?, y: y.device_ptr_mut(&stream).0 };
+    // the heuristic's candidates assume cuBLASLt's default operand alignment (256 bytes); a view
+    // into the middle of a buffer takes the GEMM + bias kernel path instead
+    if [ops.w, ops.x, ops.y, ops.bias].iter().any(|p| p % OPERAND_ALIGN != 0) {
+        return Ok(None);
+    }
     if !plan.timed && !in_capture {
         choose(lt, plan, &ops, &stream, &shape)?;
     }
