@@ -200,6 +200,11 @@ extern "C" __global__ void add_f32_bf16(const float* h, const __nv_bfloat16* v, 
   *reinterpret_cast<float4*>(y + i + 4) = *reinterpret_cast<const float4*>(a + 4);
 }
 
+// Empty kernels that mark where a DiT span begins and ends in a kernel trace
+// (`WAMACHINE_SPAN_MARKERS=1`, read by benches/gpu/kprof.py --spans).
+extern "C" __global__ void dit_span_begin() {}
+extern "C" __global__ void dit_span_end() {}
+
 // Keeps the GPU busy for `ns` nanoseconds (one thread): queued in front of a region so that the
 // host enqueues the whole region before the GPU reaches it, and events then time the kernels
 // without launch gaps (the profiler's "device-bound" mode).

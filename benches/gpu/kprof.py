@@ -1,12 +1,15 @@
 #!/usr/bin/env python3
 """Summarize a kernel trace written by libkernelprof.so (benches/gpu/kernelprof.c).
 
-    python3 benches/gpu/kprof.py TRACE.csv[.gz] [--gap-ms 2] [--top 25] [--segments]
+    python3 benches/gpu/kprof.py TRACE.csv[.gz] [--gap-ms 2] [--top 25] [--segments] [--spans]
 
 The trace is cut into segments at GPU idle gaps longer than --gap-ms (a replan's DiT work is one
 or a few segments; host-side stepping between replans leaves the GPU idle). Printed: kernel
 classes and the top kernels by GPU time, busy time (union of kernel intervals) against the
-segments' wall span, and with --segments one line per segment.
+segments' wall span, and with --segments one line per segment. With --spans (a trace taken with
+WAMACHINE_SPAN_MARKERS=1): the DiT spans between the dit_span_begin / dit_span_end marker kernels,
+their GPU time, the kernel time inside them and the idle rest, per group of spans separated by
+more than --group-gap-ms without a span (e.g. the native and the stateful mode of one bench).
 """
 import argparse
 import collections
@@ -76,6 +79,51 @@ def busy(seg):
     return total + (cur_e - cur_s if cur_e is not None else 0)
 
 
+def dit_spans(rows):
+    """(start, end) of every DiT span: from a begin marker's end to the next end marker's start."""
+    spans, start = [], None
+    for s, e, g, st, kind, name in rows:
+        if name == "dit_span_begin":
+            start = e
+        elif name == "dit_span_end" and start is not None:
+            spans.append((start, s))
+            start = None
+    return spans
+
+
+def span_report(rows, group_gap_ns):
+    work = [r for r in rows if r[5] not in ("dit_span_begin", "dit_span_end")]
+    spans = dit_spans(rows)
+    if not spans:
+        print("\nno span markers in the trace (take it with WAMACHINE_SPAN_MARKERS=1)")
+        return
+    groups, cur = [], [spans[0]]
+    for sp in spans[1:]:
+        if sp[0] - cur[-1][1] > group_gap_ns:
+            groups.append(cur)
+            cur = []
+        cur.append(sp)
+    groups.append(cur)
+    print(f"\nDiT spans (marker kernels), groups split at > {group_gap_ns / 1e6:.0f} ms without a span")
+    print(f"{'group':>5} {'spans':>6} {'span ms':>10} {'kernel ms':>10} {'idle ms':>9} {'idle %':>7} {'mean span us':>13}")
+    i = 0
+    for gi, grp in enumerate(groups):
+        total = sum(e - s for s, e in grp)
+        inside = 0
+        for s, e in grp:
+            while i < len(work) and work[i][1] <= s:
+                i += 1
+            clipped, j = [], i
+            while j < len(work) and work[j][0] < e:
+                a, b = work[j][0], work[j][1]
+                if b > s:
+                    clipped.append((max(a, s), min(b, e)))
+                j += 1
+            inside += busy(clipped) if clipped else 0
+        print(f"{gi:>5} {len(grp):>6} {total / 1e6:>10.2f} {inside / 1e6:>10.2f} {(total - inside) / 1e6:>9.2f} "
+              f"{100 * (total - inside) / max(total, 1):>7.1f} {total / len(grp) / 1e3:>13.1f}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("trace")
@@ -83,8 +131,12 @@ def main():
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--segments", action="store_true")
     ap.add_argument("--skip", type=int, default=0, help="drop the first N segments (warm-up)")
+    ap.add_argument("--spans", action="store_true", help="DiT spans between the marker kernels")
+    ap.add_argument("--group-gap-ms", type=float, default=200.0)
     args = ap.parse_args()
     rows = load(args.trace)
+    if args.spans:
+        span_report(rows, args.group_gap_ms * 1e6)
     segs = list(segments(rows, args.gap_ms * 1e6))[args.skip:]
     rows = [r for s in segs for r in s]
     if not rows:

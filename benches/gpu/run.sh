@@ -21,7 +21,8 @@
 #   concurrent_<m> --mode stateful, forced rates, prefix on the episode worker thread (its own
 #                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
 #   kprof_<m>      CUPTI kernel trace (libkernelprof.so) of --mode stateful --replans 12, forced
-#                  rates: per-kernel GPU time, GPU busy vs idle (kprof.py); trace kept as .csv.gz
+#                  rates, with the DiT span marker kernels (WAMACHINE_SPAN_MARKERS=1): per-kernel
+#                  GPU time, GPU busy vs idle, kernel vs idle time inside the DiT spans (kprof.py)
 #   profile        gpu_profile profile (phase-A op profile, same-card baseline)
 # Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
 # that fails with it is repeated without). A section is skipped when its estimate no longer
@@ -96,10 +97,10 @@ for s in $sections; do
     # kernel trace (CUPTI, libkernelprof.so) of a short forced-rate stateful run: native replans
     # first, then stateful ones; kprof.py prints per-kernel totals and GPU busy/idle per segment
     kprof_*) m=${s#kprof_}
-      CUDA_INJECTION64_PATH="$BIN/libkernelprof.so" KPROF_OUT="$RES/$s.csv" timeout 200 "$BIN/wamachine" bench --size full \
+      WAMACHINE_SPAN_MARKERS=1 CUDA_INJECTION64_PATH="$BIN/libkernelprof.so" KPROF_OUT="$RES/$s.csv" timeout 200 "$BIN/wamachine" bench --size full \
         --device cuda --dtype bf16 --model "$m" --mode stateful --replans 12 --no-compare ${FORCE[$m]} \
         --json "$RES/$s.json" > "$RES/$s-bench.txt" 2>&1; rc=$?; tail -5 "$RES/$s-bench.txt"
-      python3 .gpu/kprof.py "$RES/$s.csv" --segments > "$RES/$s.txt" 2>&1; head -60 "$RES/$s.txt"; gzip -f "$RES/$s.csv" ;;
+      python3 .gpu/kprof.py "$RES/$s.csv" --segments --spans > "$RES/$s.txt" 2>&1; head -60 "$RES/$s.txt"; gzip -f "$RES/$s.csv" ;;
     *) echo "unknown section $s"; rc=2 ;;
   esac
   echo "== section $s: rc=$rc, $(( $(date +%s) - t0 )) s"

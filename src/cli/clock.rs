@@ -36,15 +36,30 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
     use wamachine_core::cuda::{copy_counts, CopyCounts, EventClock};
 
     /// `wamachine_core::cuda::EventClock` as the engine's `DitClock`, counting driver calls
-    /// between `begin` and `end`.
+    /// between `begin` and `end`; with `WAMACHINE_SPAN_MARKERS=1` it also enqueues the span
+    /// marker kernels just outside each span (for a kernel trace; they add no time to a span).
     struct CudaClock {
         events: EventClock,
         copies: SpanCopies,
         open: Option<CopyCounts>,
+        markers: Option<(Device, bool)>,
+    }
+
+    impl CudaClock {
+        /// Marks a span boundary once per span (a failed marker only loses it in the trace).
+        fn mark(&mut self, begin: bool) {
+            if let Some((device, open)) = &mut self.markers {
+                if *open != begin {
+                    let _ = wamachine_core::cuda::span_marker(device, begin);
+                    *open = begin;
+                }
+            }
+        }
     }
 
     impl wamachine_stateful::DitClock for CudaClock {
         fn begin(&mut self) {
+            self.mark(true);
             self.events.begin();
             if self.open.is_none() {
                 self.open = copy_counts();
@@ -52,6 +67,7 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
         }
         fn end(&mut self) {
             self.events.end();
+            self.mark(false);
             if let (Some(start), Some(now)) = (self.open.take(), copy_counts()) {
                 self.copies.inner.lock().expect("span copy counter").add(&now.since(&start));
             }
@@ -63,7 +79,8 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
 
     if device.is_cuda() {
         let copies = SpanCopies::default();
-        let clock = CudaClock { events: EventClock::new(device)?, copies: copies.clone(), open: None };
+        let markers = (std::env::var("WAMACHINE_SPAN_MARKERS").as_deref() == Ok("1")).then(|| (device.clone(), false));
+        let clock = CudaClock { events: EventClock::new(device)?, copies: copies.clone(), open: None, markers };
         Ok((engine.with_clock(Box::new(clock)), Some(copies)))
     } else {
         Ok((engine, None))

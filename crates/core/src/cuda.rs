@@ -33,6 +33,12 @@ pub fn spin(device: &Device, ms: f64) -> Result<()> {
     crate::nn::cuda_kernels::spin(device, (ms * 1e6) as u64)
 }
 
+/// Enqueues an empty kernel named `dit_span_begin` (`begin`) or `dit_span_end`, so that a
+/// kernel trace (benches/gpu/kernelprof.c) shows where the DiT spans are.
+pub fn span_marker(device: &Device, begin: bool) -> Result<()> {
+    crate::nn::cuda_kernels::span_marker(device, begin)
+}
+
 // ------------------------------------------------------------------ small-upload cache
 
 /// While alive (on this thread), candle serves its small host→device uploads — the dims and

@@ -421,6 +421,16 @@ pub(crate) fn flash_attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&
     wrap(out, &dev, (b, nq, h, d)).transpose(1, 2)
 }
 
+/// Enqueues the empty marker kernel `dit_span_begin` or `dit_span_end` (kernel traces).
+pub fn span_marker(device: &Device, begin: bool) -> Result<()> {
+    let Device::Cuda(dev) = device else { return Ok(()) };
+    let name = if begin { "dit_span_begin" } else { "dit_span_end" };
+    let f = dev.get_or_load_custom_func(name, ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    let cfg = LaunchConfig { grid_dim: (1, 1, 1), block_dim: (1, 1, 1), shared_mem_bytes: 0 };
+    unsafe { f.builder().launch(cfg) }.w()?;
+    Ok(())
+}
+
 /// Enqueues a kernel that keeps the GPU busy for `ns` nanoseconds (profiling helper).
 pub fn spin(device: &Device, ns: u64) -> Result<()> {
     let Device::Cuda(dev) = device else { return Ok(()) };
