@@ -7,8 +7,8 @@
 //! Column-major view of the row-major tensors: `yᵀ [N, M] = W [N, K] · xᵀ [K, M]`, so `A` is
 //! the weight (stored `[K, N]` column-major, op T), `B` is `x` (`[K, M]`, op N), and the bias
 //! runs along `yᵀ`'s rows. Each thread gets its own handle and 32 MiB workspace (the episode
-//! worker's prefix runs on its own per-thread stream); both live as long as the process,
-//! because captured graphs keep pointing at the workspace.
+//! worker's prefix runs on its own per-thread stream); they and the per-shape descriptors live
+//! as long as the process, because captured graphs keep pointing at the workspace.
 
 use std::collections::HashMap;
 use std::ffi::c_void;
@@ -17,7 +17,7 @@ use std::sync::{Mutex, OnceLock};
 use std::thread::ThreadId;
 
 use candle_core::cuda_backend::cudarc::cublaslt::{result as lt, sys};
-use candle_core::cuda_backend::cudarc::driver::{sys as driver, CudaSlice, DevicePtr, DevicePtrMut};
+use candle_core::cuda_backend::cudarc::driver::{sys as driver, CudaSlice, CudaStream, DevicePtr, DevicePtrMut};
 use candle_core::cuda_backend::WrapErr;
 use candle_core::op::BackpropOp;
 use candle_core::{bail, CudaStorage, DType, Device, Result, Storage, Tensor};
@@ -208,13 +208,7 @@ fn launch(
 }
 
 /// Times each candidate of `plan` on `stream` and keeps the fastest (errors drop a candidate).
-fn choose(
-    lt: &ThreadLt,
-    plan: &mut Plan,
-    ops: &Operands,
-    s: &candle_core::cuda_backend::cudarc::driver::CudaStream,
-    shape: &Shape,
-) -> Result<()> {
+fn choose(lt: &ThreadLt, plan: &mut Plan, ops: &Operands, s: &CudaStream, shape: &Shape) -> Result<()> {
     let ctx = s.context();
     let timing = Some(driver::CUevent_flags::CU_EVENT_DEFAULT); // `None` would disable timing
     let (start, stop) = (ctx.new_event(timing).w()?, ctx.new_event(timing).w()?);
@@ -238,7 +232,7 @@ fn choose(
     Ok(())
 }
 
-fn capturing(stream: &candle_core::cuda_backend::cudarc::driver::CudaStream) -> Result<bool> {
+fn capturing(stream: &CudaStream) -> Result<bool> {
     Ok(stream.capture_status().w()? != driver::CUstreamCaptureStatus::CU_STREAM_CAPTURE_STATUS_NONE)
 }
 
