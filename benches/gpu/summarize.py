@@ -25,7 +25,7 @@ def bench_table(kind, title):
     for m in REF:
         # run 2 named the (Cosmos-only) concurrent run `concurrent`
         j = load(f"{kind}_{m}.json") or (load("concurrent.json") if kind == "concurrent" and m == "cosmos" else None)
-        if not j and kind in ("concurrent", "eager"):
+        if not j and kind in ("concurrent", "eager", "nolt"):
             continue
         if not j:
             print(f"| {TITLE[m]} | (not run) |" + " |" * 15); continue
@@ -52,7 +52,7 @@ def gpu_table():
     print("\n### Peak GPU memory and CUDA driver calls per replan (interposer counts)\n")
     print("| model | run | mode | param cache | peak pool used GiB | inside DiT spans: HtoD / DtoH / other memcpy / syncs / launches | whole replan cycle: HtoD / DtoH (bytes) / syncs | engine gate+result reads |")
     print("|---|---|---|---|---|---|---|---|")
-    for kind in ("bench", "stateful", "natural", "nocache", "eager", "concurrent"):
+    for kind in ("bench", "stateful", "natural", "nocache", "eager", "nolt", "concurrent"):
         for m in REF:
             name = f"{kind}_{m}"
             j = load(f"{name}-gpu.json") or (load("concurrent-gpu.json") if name == "concurrent_cosmos" else None)
@@ -101,5 +101,6 @@ bench_table("stateful", "Native + stateful, acceptance forced to the paper's rat
 bench_table("natural", "Stateful with natural gates (seeded random weights' own acceptance)")
 bench_table("nocache", "Native with candle's small-upload cache off (finding 1 A/B)")
 bench_table("eager", "Native with the block segments run eagerly (`--no-cuda-graphs`; CUDA-graph A/B)")
+bench_table("nolt", "Native with the cuBLASLt linears off (`WAMACHINE_FUSED` without `lt_gemm`; the `lt_gemm` A/B)")
 bench_table("concurrent", "Forced rates, prefix on the episode worker thread during 100 ms of simulated execution per chunk (O2A excludes a prefix that finished in time)")
 gpu_table(); guard(); o2a()
