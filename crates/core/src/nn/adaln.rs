@@ -90,6 +90,11 @@ mod tests {
         assert_eq!(y, vec![vec![2.5, 1.5], vec![6.5, 3.5]]);
         let g = gated_add(&x, &Tensor::new(&[[2f32, 0.]], d).unwrap(), &x).unwrap();
         assert_eq!(g.to_vec2::<f32>().unwrap(), vec![vec![3., 2.], vec![9., 4.]]);
+        // the ungated residual widens a bf16 sub-layer output to the f32 stream
+        let y = Tensor::new(&[[0.5f32, -1.], [2., 0.25]], d).unwrap().to_dtype(DType::BF16).unwrap();
+        let r = residual_add(&x, &y).unwrap();
+        assert_eq!(r.dtype(), DType::F32);
+        assert_eq!(r.to_vec2::<f32>().unwrap(), vec![vec![1.5, 1.], vec![5., 4.25]]);
         // the fused form is the composition on the CPU, bit for bit
         let ln = layer_norm_modulate(&x, &shift, &scale, 1e-6).unwrap().to_vec2::<f32>().unwrap();
         let comp = modulate(&crate::nn::layer_norm(&x, 1e-6).unwrap(), &shift, &scale).unwrap();

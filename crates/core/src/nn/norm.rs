@@ -195,6 +195,26 @@ mod tests {
     use candle_core::Device;
 
     #[test]
+    fn forward_to_is_forward_then_cast() {
+        let d = &Device::Cpu;
+        let x = Tensor::new(&[[1f32, -2., 3.5, 0.25], [10., 11., 9., 12.5]], d).unwrap();
+        let ln = LayerNorm {
+            affine: Some((
+                Tensor::new(&[1f32, 0.5, 2., -1.], d).unwrap(),
+                Tensor::new(&[0f32, 1., -1., 0.5], d).unwrap(),
+            )),
+            eps: 1e-6,
+        };
+        for dtype in [DType::F32, DType::BF16] {
+            let got = ln.forward_to(&x, dtype).unwrap();
+            assert_eq!(got.dtype(), dtype);
+            let want = ln.forward(&x).unwrap().to_dtype(dtype).unwrap();
+            let (g, w) = (got.to_dtype(DType::F32).unwrap(), want.to_dtype(DType::F32).unwrap());
+            assert_eq!(g.to_vec2::<f32>().unwrap(), w.to_vec2::<f32>().unwrap());
+        }
+    }
+
+    #[test]
     fn layer_norm_is_two_pass_and_exact_for_offset_rows() {
         // A row with a large mean: one-pass E[x²]−E[x]² would lose digits here.
         let row: Vec<f32> = (0..8).map(|i| 1000.0 + i as f32 * 0.5).collect();
