@@ -22,31 +22,22 @@ pub fn linear_act(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, act: Optio
     if let Some(b) = bias {
         use super::fused::{self, Kernel};
         let dt = x.dtype();
+        // both fused paths take a weight and bias in x's dtype, the bias one per output
+        let fits = weight.dtype() == dt && b.dtype() == dt && weight.dims().first().is_some_and(|&n| b.dims() == [n]);
         let epilogue = match act {
             None => Some(super::lt_gemm::Epilogue::Bias),
             Some(Activation::GeluTanh) => Some(super::lt_gemm::Epilogue::GeluBias),
             Some(_) => None,
         };
-        if let Some(epilogue) = epilogue.filter(|_| {
-            fused::applies(Kernel::LtGemm, x)
-                && dt == candle_core::DType::BF16
-                && weight.dtype() == dt
-                && b.dtype() == dt
-                && weight.rank() == 2
-                && b.dims() == [weight.dims()[0]]
-        }) {
-            if let Some(y) =
-                super::lt_gemm::linear(&x.contiguous()?, &weight.contiguous()?, &b.contiguous()?, epilogue)?
-            {
-                return Ok(y);
+        if let Some(epilogue) = epilogue {
+            if fits && dt == candle_core::DType::BF16 && weight.rank() == 2 && fused::applies(Kernel::LtGemm, x) {
+                let (x, w, b) = (x.contiguous()?, weight.contiguous()?, b.contiguous()?);
+                if let Some(y) = super::lt_gemm::linear(&x, &w, &b, epilogue)? {
+                    return Ok(y);
+                }
             }
         }
-        if fused::applies(Kernel::BiasAct, x)
-            && fused::kernel_dtype(dt)
-            && weight.dtype() == dt
-            && b.dtype() == dt
-            && b.dims() == [weight.dim(0)?]
-        {
+        if fits && fused::kernel_dtype(dt) && fused::applies(Kernel::BiasAct, x) {
             let y = candle_nn::Linear::new(weight.clone(), None).forward(x)?;
             let code = act.map_or(0, Activation::code);
             return super::cuda_kernels::bias_act(&y.contiguous()?, &b.contiguous()?, code);
