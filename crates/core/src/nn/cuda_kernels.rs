@@ -118,7 +118,7 @@ fn layer_norm_t<T: CudaDType + DeviceRepr, O: CudaDType + DeviceRepr>(
     let mut out = unsafe { dev.alloc::<O>(rows * d)? };
     // the vectorized kernel reads runs of 8 elements: every row it reads must start 16-byte aligned
     let bytes = std::mem::size_of::<T>();
-    let aligned = |l: &Layout| (l.start_offset() * bytes).is_multiple_of(16);
+    let aligned = |l: &Layout| aligned16(l, bytes);
     let v8 = d % 8 == 0
         && aligned(xl)
         && aff.as_ref().is_none_or(|((_, wl), (_, bl))| aligned(wl) && aligned(bl))
@@ -262,10 +262,15 @@ fn bias_act_t<T: CudaDType + DeviceRepr>(x: &Tensor, bias: &Tensor, act: u32) ->
     Ok(wrap(out, &dev, x.shape().clone()))
 }
 
+/// Whether a tensor of `elem_bytes`-byte elements with layout `l` starts on a 16-byte boundary
+/// (the vectorized kernels' loads).
+fn aligned16(l: &Layout, elem_bytes: usize) -> bool {
+    (l.start_offset() * elem_bytes).is_multiple_of(16)
+}
+
 /// Whether `t` (contiguous) can be read 16 bytes at a time in runs of 8 elements.
 fn flat8(t: &Tensor) -> bool {
-    let bytes = t.dtype().size_in_bytes();
-    t.is_contiguous() && t.elem_count().is_multiple_of(8) && (t.layout().start_offset() * bytes).is_multiple_of(16)
+    t.is_contiguous() && t.elem_count().is_multiple_of(8) && aligned16(t.layout(), t.dtype().size_in_bytes())
 }
 
 fn flat_grid(n: usize) -> LaunchConfig {
@@ -486,11 +491,10 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
     };
     let mut out = unsafe { dev.alloc::<T>(b * n * c)? };
     // the vectorized kernel: runs of 8 channels, 16-byte aligned rows, weights and tables
-    let aligned = |l: &Layout, bytes: usize| (l.start_offset() * bytes).is_multiple_of(16);
     let v8 = c <= MAX_NORM_DIM
-        && aligned(xl, std::mem::size_of::<T>())
-        && aligned(wl, std::mem::size_of::<W>())
-        && tables.as_ref().is_none_or(|((_, cl), (_, sl))| aligned(cl, 4) && aligned(sl, 4));
+        && aligned16(xl, std::mem::size_of::<T>())
+        && aligned16(wl, std::mem::size_of::<W>())
+        && tables.as_ref().is_none_or(|((_, cl), (_, sl))| aligned16(cl, 4) && aligned16(sl, 4));
     let name = if v8 { format!("{name}_v8") } else { name.to_string() };
     let f = dev.get_or_load_custom_func(&name, NORM_MODULE, NORM_PTX)?;
     let full = u32::from(w.elem_count() == c && heads > 1);
