@@ -253,12 +253,11 @@ pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, epilogue: Epilogue) -> 
     let m = x.elem_count() / k.max(1);
     let shape = Shape { m: m as u64, n: n as u64, k: k as u64, epilogue };
     let stream = dev.cuda_stream();
-    let in_capture = capturing(&stream)?;
     let mut guard = state().lock().map_err(|_| candle_core::Error::Msg("lt_gemm: poisoned".into()))?;
     let st = &mut *guard;
     let tid = std::thread::current().id();
     if let std::collections::hash_map::Entry::Vacant(slot) = st.threads.entry(tid) {
-        if in_capture {
+        if capturing(&stream)? {
             return Ok(None);
         }
         let handle = lt::create_handle().map_err(|x| lt_err("handle", &shape, x))?;
@@ -293,7 +292,8 @@ pub(crate) fn linear(x: &Tensor, w: &Tensor, b: &Tensor, epilogue: Epilogue) -> 
     if [ops.w, ops.x, ops.y, ops.bias].iter().any(|p| p % OPERAND_ALIGN != 0) {
         return Ok(None);
     }
-    if !plan.timed && !in_capture {
+    // the capture query is a driver call: only a shape still to be timed asks it
+    if !plan.timed && !capturing(&stream)? {
         choose(lt, plan, &ops, &stream, &shape)?;
     }
     launch(lt, plan, plan.chosen, &ops, stream.cu_stream(), &shape)?;
