@@ -11,7 +11,62 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
 use candle_core::Device;
-use wamachine_stateful::{Engine, WamModel};
+use wamachine_stateful::{Engine, SpanKind, SpanTimes, WamModel};
+
+/// The keys of the spans a device clock opened, paired in order with the spans' times at the
+/// take: the key side of `CudaClock` (testable without a device). `begun`/`ended` follow the
+/// device clock's own `begin`/`end`, told whether those opened / completed a span, so that the
+/// keys are exactly the spans the device clock will time.
+#[derive(Debug, Default)]
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+struct SpanKeys {
+    open: Option<(usize, SpanKind)>,
+    done: Vec<(usize, SpanKind)>,
+}
+
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+impl SpanKeys {
+    /// After the device clock's `begin`; `opened`: it opened a span (not already open, recorded).
+    fn begun(&mut self, branch: usize, kind: SpanKind, opened: bool) {
+        if opened {
+            self.open = Some((branch, kind));
+        }
+    }
+
+    /// After the device clock's `end`; `completed`: the open span was recorded.
+    fn ended(&mut self, completed: bool) {
+        let key = self.open.take();
+        if completed {
+            self.done.extend(key);
+        }
+    }
+
+    /// The times of the spans since the last take: `spans_ms` is the device clock's take (each
+    /// span's ms in order), `None` on a device error (then every key and the total are NaN).
+    fn take(&mut self, spans_ms: Option<Vec<f64>>) -> SpanTimes {
+        let keys = std::mem::take(&mut self.done);
+        let mut times = SpanTimes::default();
+        match spans_ms {
+            Some(ms) => {
+                debug_assert_eq!(keys.len(), ms.len(), "one key per timed span");
+                for (i, ms) in ms.into_iter().enumerate() {
+                    match keys.get(i) {
+                        Some(&(branch, kind)) => times.add_span(branch, kind, ms),
+                        // Unkeyed (never expected): still part of the total.
+                        None => times.total_ms += ms,
+                    }
+                }
+            }
+            None => {
+                for (branch, kind) in keys {
+                    times.add_span(branch, kind, f64::NAN);
+                }
+                times.total_ms = f64::NAN;
+            }
+        }
+        times
+    }
+}
 
 /// Driver calls inside the DiT spans since the last [`SpanCopies::take`].
 #[derive(Clone, Default)]
@@ -40,6 +95,7 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
     /// marker kernels just outside each span (for a kernel trace; they add no time to a span).
     struct CudaClock {
         events: EventClock,
+        keys: SpanKeys,
         copies: SpanCopies,
         open: Option<CopyCounts>,
         markers: Option<(Device, bool)>,
@@ -58,29 +114,38 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
     }
 
     impl wamachine_stateful::DitClock for CudaClock {
-        fn begin(&mut self) {
+        fn begin(&mut self, branch: usize, kind: SpanKind) {
             self.mark(true);
-            self.events.begin();
+            let opened = self.events.begin();
+            self.keys.begun(branch, kind, opened);
             if self.open.is_none() {
                 self.open = copy_counts();
             }
         }
         fn end(&mut self) {
-            self.events.end();
+            let completed = self.events.end();
+            self.keys.ended(completed);
             self.mark(false);
             if let (Some(start), Some(now)) = (self.open.take(), copy_counts()) {
                 self.copies.inner.lock().expect("span copy counter").add(&now.since(&start));
             }
         }
-        fn take_ms(&mut self) -> f64 {
-            self.events.take_ms()
+        fn take(&mut self) -> SpanTimes {
+            let spans = self.events.take_spans_ms();
+            self.keys.take(spans)
         }
     }
 
     if device.is_cuda() {
         let copies = SpanCopies::default();
         let markers = (std::env::var("WAMACHINE_SPAN_MARKERS").as_deref() == Ok("1")).then(|| (device.clone(), false));
-        let clock = CudaClock { events: EventClock::new(device)?, copies: copies.clone(), open: None, markers };
+        let clock = CudaClock {
+            events: EventClock::new(device)?,
+            keys: SpanKeys::default(),
+            copies: copies.clone(),
+            open: None,
+            markers,
+        };
         Ok((engine.with_clock(Box::new(clock)), Some(copies)))
     } else {
         Ok((engine, None))
@@ -99,5 +164,37 @@ pub fn describe(device: &Device) -> &'static str {
         "CUDA-event time of the DiT spans"
     } else {
         "wall time of the DiT spans (CPU calls are synchronous)"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The keys pair with the spans the device clock timed, in order; refused or lost spans
+    /// take no key; a device error makes everything NaN.
+    #[test]
+    fn span_keys_pair_with_the_timed_spans() {
+        let mut k = SpanKeys::default();
+        k.begun(1, SpanKind::Prepare, true);
+        k.begun(0, SpanKind::Step, false); // already open: the first key stays
+        k.ended(true);
+        k.begun(0, SpanKind::Step, false); // recording failed: no span
+        k.ended(false);
+        k.begun(1, SpanKind::Step, true);
+        k.ended(false); // the end event failed: the span is lost
+        k.begun(0, SpanKind::Step, true);
+        k.ended(true);
+        k.ended(true); // nothing open
+        let t = k.take(Some(vec![8.0, 3.0]));
+        assert_eq!((t.step_ms, t.prepare_ms, t.total_ms), (vec![3.0], vec![0.0, 8.0], 11.0));
+        assert_eq!(k.take(Some(vec![])), SpanTimes::default());
+
+        k.begun(1, SpanKind::Step, true);
+        k.ended(true);
+        let t = k.take(None);
+        assert!(t.total_ms.is_nan() && t.step_ms[1].is_nan(), "{t:?}");
+        assert!(k.take(None).total_ms.is_nan(), "an error without spans is still reported");
+        assert_eq!(k.take(Some(vec![])), SpanTimes::default(), "the keys were consumed");
     }
 }

@@ -80,9 +80,11 @@ pub fn param_cache_active() -> bool {
 
 /// GPU time of the spans bracketed by [`EventClock::begin`] / [`EventClock::end`]: a pair of
 /// CUDA events recorded on the device's stream (no synchronization inside the loop);
-/// [`EventClock::take_ms`] waits for the last event and returns the summed elapsed time since
-/// the previous take. The method set of `wamachine_stateful::DitClock`; the runtime wraps it in
-/// a newtype implementing that trait. Events are recycled.
+/// [`EventClock::take_spans_ms`] waits for the last event and returns the elapsed time of each
+/// span since the previous take, in order ([`EventClock::take_ms`]: their sum). The method set
+/// of `wamachine_stateful::DitClock`; the runtime wraps it in a newtype implementing that trait
+/// (keying the spans it opens). Events are recycled. A failed event record never panics: the
+/// span is lost and the next take reports the error.
 pub struct EventClock {
     stream: Arc<CudaStream>,
     open: Option<CudaEvent>,
@@ -120,19 +122,28 @@ impl EventClock {
         Some(ev)
     }
 
-    /// Marks the start of a DiT span.
-    pub fn begin(&mut self) {
-        if self.open.is_none() {
-            self.open = self.record();
+    /// Marks the start of a DiT span; `true` if this call opened one (`false`: a span was
+    /// already open, or recording failed).
+    pub fn begin(&mut self) -> bool {
+        if self.open.is_some() {
+            return false;
         }
+        self.open = self.record();
+        self.open.is_some()
     }
 
-    /// Marks the end of the open span.
-    pub fn end(&mut self) {
-        if let Some(start) = self.open.take() {
-            match self.record() {
-                Some(end) => self.spans.push((start, end)),
-                None => self.pool.push(start),
+    /// Marks the end of the open span; `true` if a span was completed (it is among the next
+    /// take's spans).
+    pub fn end(&mut self) -> bool {
+        let Some(start) = self.open.take() else { return false };
+        match self.record() {
+            Some(end) => {
+                self.spans.push((start, end));
+                true
+            }
+            None => {
+                self.pool.push(start);
+                false
             }
         }
     }
@@ -142,19 +153,32 @@ impl EventClock {
         self.spans.len()
     }
 
-    /// Summed GPU milliseconds of the spans since the last take (synchronizes on the last event).
-    pub fn try_take_ms(&mut self) -> Result<f64> {
+    /// GPU milliseconds of each span since the last take, in the order they were recorded
+    /// (synchronizes on each span's end event). The spans are consumed even on an error.
+    pub fn try_take_spans_ms(&mut self) -> Result<Vec<f64>> {
+        let spans = std::mem::take(&mut self.spans);
         if let Some(e) = self.failed.take() {
+            self.pool.extend(spans.into_iter().flat_map(|(a, b)| [a, b]));
             bail!("EventClock: recording an event failed: {e}");
         }
-        let mut total = 0.0;
-        for (a, b) in std::mem::take(&mut self.spans) {
+        let mut out = Vec::with_capacity(spans.len());
+        for (a, b) in spans {
             b.synchronize().map_err(err)?;
-            total += a.elapsed_ms(&b).map_err(err)? as f64;
+            out.push(a.elapsed_ms(&b).map_err(err)? as f64);
             self.pool.push(a);
             self.pool.push(b);
         }
-        Ok(total)
+        Ok(out)
+    }
+
+    /// Summed GPU milliseconds of the spans since the last take (synchronizes on the last event).
+    pub fn try_take_ms(&mut self) -> Result<f64> {
+        Ok(self.try_take_spans_ms()?.iter().fold(0.0, |t, ms| t + ms))
+    }
+
+    /// [`EventClock::try_take_spans_ms`], `None` on a CUDA error (the caller reports NaN).
+    pub fn take_spans_ms(&mut self) -> Option<Vec<f64>> {
+        self.try_take_spans_ms().ok()
     }
 
     /// [`EventClock::try_take_ms`], NaN on a CUDA error (the trait's signature has no `Result`).

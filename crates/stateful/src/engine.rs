@@ -25,7 +25,7 @@ use crate::error::{During, EngineError, Result};
 use crate::machine::{
     Decision, PathKind, PrefixOutcome, RefreshReason, ReplanMachine, ReplanStart, RrDecision, TraceEvent, Verdict,
 };
-use crate::metrics::{BranchCounters, DitClock, ReplanPath, ReplanRecord, WallClock};
+use crate::metrics::{BranchCounters, DitClock, ReplanPath, ReplanRecord, SpanKind, SpanTimes, WallClock};
 use crate::model::{BranchSample, Observation, StepInput, TrackInput, WamModel};
 use crate::noise::{forced_verdict, replan_noise};
 use crate::observation_rebind::{consistency, OrGate};
@@ -74,7 +74,8 @@ type Step<T> = std::result::Result<T, Halt>;
 struct Tally {
     branches: Vec<BranchCounters>,
     host_reads: usize,
-    gpu_anticipatory: f64,
+    /// DiT time of the prefix (and of a failed prefix's work).
+    gpu_anticipatory: SpanTimes,
     non_finite: Vec<NonFiniteEvent>,
     prefix_started: bool,
 }
@@ -300,15 +301,22 @@ impl<M: WamModel> Engine<M> {
         self.last = None;
         self.records.clear();
         self.trace.clear();
-        let _ = self.clock.take_ms();
+        let _ = self.clock.take();
     }
 
     /// Ends the episode: a prefix nobody consumed is added to the last replan's record.
     pub fn end_episode(&mut self) -> (Vec<ReplanRecord>, Vec<TraceEvent>) {
         let pending = std::mem::replace(&mut self.next, Tally::new(self.model.spec().branches.len()));
         if let Some(last) = self.records.last_mut() {
-            last.gpu_ms += pending.gpu_anticipatory;
-            last.gpu_ms_anticipatory += pending.gpu_anticipatory;
+            let unconsumed = pending.gpu_anticipatory.with_branches(last.branches.len());
+            last.gpu_ms += unconsumed.total_ms;
+            last.gpu_ms_anticipatory += unconsumed.total_ms;
+            for (t, u) in last.gpu_ms_step_by_branch.iter_mut().zip(&unconsumed.step_ms) {
+                *t += u;
+            }
+            for (t, u) in last.gpu_ms_prepare_by_branch.iter_mut().zip(&unconsumed.prepare_ms) {
+                *t += u;
+            }
             last.host_reads += pending.host_reads;
             for (c, p) in last.branches.iter_mut().zip(&pending.branches) {
                 add_counters(c, p);
@@ -433,14 +441,18 @@ impl<M: WamModel> Engine<M> {
         self.retained = if self.profile.mechanisms.tr { Some(self.retain(&runs, t)?) } else { None };
         self.last = Some(LastReplan { cond, samples, observation: observation.clone() });
 
-        let foreground = self.clock.take_ms();
+        let foreground = self.clock.take();
+        let mut times = foreground.clone().with_branches(nb);
+        times.add(&tally.gpu_anticipatory);
         let layer_evals = tally.branches.iter().map(|b| b.layer_evals()).sum();
         let record = ReplanRecord {
             replan: t,
             path,
-            gpu_ms: foreground + tally.gpu_anticipatory,
-            gpu_ms_foreground: foreground,
-            gpu_ms_anticipatory: tally.gpu_anticipatory,
+            gpu_ms: foreground.total_ms + tally.gpu_anticipatory.total_ms,
+            gpu_ms_foreground: foreground.total_ms,
+            gpu_ms_anticipatory: tally.gpu_anticipatory.total_ms,
+            gpu_ms_step_by_branch: times.step_ms,
+            gpu_ms_prepare_by_branch: times.prepare_ms,
             o2a_ms: None,
             layer_evals,
             branches: tally.branches,
@@ -485,10 +497,10 @@ impl<M: WamModel> Engine<M> {
         let cond = self.model.condition(&predicted).map_err(|e| self.model_err("condition (predicted)", e))?;
         let mut tally = std::mem::take(&mut self.next);
         tally.prefix_started = true;
-        let _ = self.clock.take_ms();
+        let _ = self.clock.take();
         let ctx = Ctx { replan: t, anticipatory: true, reference: false };
         let outcome = self.run_prefix(predicted, cond, ctx, &mut tally);
-        tally.gpu_anticipatory += self.clock.take_ms();
+        tally.gpu_anticipatory.add(&self.clock.take());
         let result = match outcome {
             Ok(prefix) => {
                 self.prefix = Some(prefix);
@@ -741,7 +753,7 @@ impl<M: WamModel> Engine<M> {
         tally: &mut Tally,
     ) -> Step<()> {
         if !ctx.reference {
-            self.clock.begin();
+            self.clock.begin(b, SpanKind::Prepare);
         }
         let r = self.model.prepare_branch(b, cond, earlier);
         if !ctx.reference {
@@ -819,7 +831,7 @@ impl<M: WamModel> Engine<M> {
         let timed = !ctx.reference;
 
         if timed {
-            self.clock.begin();
+            self.clock.begin(b, SpanKind::Step);
         }
         let (h0, sctx) = self.model.embed(b, &input, cond).map_err(|e| self.model_err("embed", e))?;
         let mut new_layer: Option<LayerState> = None;
@@ -889,7 +901,7 @@ impl<M: WamModel> Engine<M> {
                 }
             };
             if timed {
-                self.clock.begin();
+                self.clock.begin(b, SpanKind::Step);
             }
             let h_e = match reused {
                 Some(h_e) => h_e,

@@ -83,7 +83,8 @@ pub use machine::{
     RrDecision, TraceEvent, TraceKind, Verdict,
 };
 pub use metrics::{
-    BranchCounters, DitClock, EpisodeReport, ModeDetails, ModeReport, ReplanPath, ReplanRecord, SpanClock, WallClock,
+    BranchCounters, CostWeighted, DitClock, EpisodeReport, ModeDetails, ModeReport, ReplanPath, ReplanRecord,
+    SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{
     BranchSample, BranchSpec, FieldSpec, Forecaster, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,

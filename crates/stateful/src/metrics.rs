@@ -9,6 +9,10 @@
 //!   Solver updates, gates, encoding and readout are outside the spans. A prefix that no replan
 //!   consumed (the episode ended) is added to the last replan. Mean = total / replans, first
 //!   replans included; p50/p95 by linear interpolation between order statistics.
+//! - **GPU time by branch**: every span is keyed by its branch and [`SpanKind`] (denoising
+//!   step or `prepare_branch`); a record's per-branch step and prepare times follow the GPU
+//!   time's accounting and sum to it. [`ModeDetails::cost_weighted`] compares a mode's GPU
+//!   time with its step layer evaluations priced at native's ms per layer of each branch.
 //! - **O2A**: wall time from handing the real observation to the episode to the action chunk
 //!   being available (encoding, any wait for the prefix, rebinding, the rest of the replan).
 //! - **r_RR** = reused middles / gate attempts. **Skip fraction** = skipped layer evaluations /
@@ -23,7 +27,7 @@
 //!   result; counted per replan.
 
 use std::collections::BTreeMap;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -33,61 +37,124 @@ use crate::profile::Profile;
 use crate::safety::NonFiniteEvent;
 
 /// Measures the DiT computation. `begin`/`end` bracket each DiT span inside the loop (no
-/// synchronization there); `take_ms` returns the time since the last take and may synchronize
-/// the device (called at replan boundaries). A CUDA implementation records events on the
-/// model's stream in `begin`/`end` and sums their elapsed times in `take_ms`.
+/// synchronization there), keyed by the branch it computes and its [`SpanKind`]; `take`
+/// returns the span times since the last take and may synchronize the device (called at replan
+/// boundaries). A CUDA implementation records events on the model's stream in `begin`/`end`
+/// and sums their elapsed times by key in `take`.
 pub trait DitClock: Send {
-    fn begin(&mut self);
+    fn begin(&mut self, branch: usize, kind: SpanKind);
     fn end(&mut self);
-    fn take_ms(&mut self) -> f64;
+    fn take(&mut self) -> SpanTimes;
+}
+
+/// What a DiT span computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum SpanKind {
+    /// Part of a denoising step: embed, blocks, output head.
+    Step,
+    /// A branch's preparation pass (`WamModel::prepare_branch`, e.g. the Fast-WAM prefill).
+    Prepare,
+}
+
+/// DiT time by span key, in milliseconds. `Σ step_ms + Σ prepare_ms = total_ms` up to float
+/// rounding (a failed device clock reports a NaN total).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SpanTimes {
+    /// Σ of every span.
+    pub total_ms: f64,
+    /// Σ of the [`SpanKind::Step`] spans, by branch index.
+    pub step_ms: Vec<f64>,
+    /// Σ of the [`SpanKind::Prepare`] spans, by branch index.
+    pub prepare_ms: Vec<f64>,
+}
+
+fn add_by_branch(to: &mut Vec<f64>, from: &[f64]) {
+    if to.len() < from.len() {
+        to.resize(from.len(), 0.0);
+    }
+    for (t, f) in to.iter_mut().zip(from) {
+        *t += f;
+    }
+}
+
+impl SpanTimes {
+    /// Adds one span of `ms` to its key and to the total.
+    pub fn add_span(&mut self, branch: usize, kind: SpanKind, ms: f64) {
+        let v = match kind {
+            SpanKind::Step => &mut self.step_ms,
+            SpanKind::Prepare => &mut self.prepare_ms,
+        };
+        if v.len() <= branch {
+            v.resize(branch + 1, 0.0);
+        }
+        v[branch] += ms;
+        self.total_ms += ms;
+    }
+
+    /// At least `n` branches in each list (the branches without spans get 0).
+    pub fn with_branches(mut self, n: usize) -> Self {
+        for v in [&mut self.step_ms, &mut self.prepare_ms] {
+            if v.len() < n {
+                v.resize(n, 0.0);
+            }
+        }
+        self
+    }
+
+    /// Adds `other`, key by key and total to total.
+    pub fn add(&mut self, other: &SpanTimes) {
+        add_by_branch(&mut self.step_ms, &other.step_ms);
+        add_by_branch(&mut self.prepare_ms, &other.prepare_ms);
+        self.total_ms += other.total_ms;
+    }
 }
 
 /// Wall-clock time of the spans (exact on CPU, where the DiT calls are synchronous).
 #[derive(Debug, Default)]
 pub struct WallClock {
-    started: Option<Instant>,
-    total: Duration,
+    started: Option<(Instant, usize, SpanKind)>,
+    times: SpanTimes,
 }
 
 impl DitClock for WallClock {
-    fn begin(&mut self) {
-        self.started = Some(Instant::now());
+    fn begin(&mut self, branch: usize, kind: SpanKind) {
+        self.started = Some((Instant::now(), branch, kind));
     }
     fn end(&mut self) {
-        if let Some(t) = self.started.take() {
-            self.total += t.elapsed();
+        if let Some((t, branch, kind)) = self.started.take() {
+            self.times.add_span(branch, kind, t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    fn take_ms(&mut self) -> f64 {
-        std::mem::take(&mut self.total).as_secs_f64() * 1e3
+    fn take(&mut self) -> SpanTimes {
+        std::mem::take(&mut self.times)
     }
 }
 
-/// A deterministic clock: every span counts `ms_per_span` (accounting tests).
+/// A deterministic clock: every span counts `ms_per_span` to its key (accounting tests).
 #[derive(Debug)]
 pub struct SpanClock {
     pub ms_per_span: f64,
-    open: bool,
-    spans: usize,
+    open: Option<(usize, SpanKind)>,
+    times: SpanTimes,
 }
 
 impl SpanClock {
     pub fn new(ms_per_span: f64) -> Self {
-        Self { ms_per_span, open: false, spans: 0 }
+        Self { ms_per_span, open: None, times: SpanTimes::default() }
     }
 }
 
 impl DitClock for SpanClock {
-    fn begin(&mut self) {
-        self.open = true;
+    fn begin(&mut self, branch: usize, kind: SpanKind) {
+        self.open = Some((branch, kind));
     }
     fn end(&mut self) {
-        if std::mem::take(&mut self.open) {
-            self.spans += 1;
+        if let Some((branch, kind)) = self.open.take() {
+            self.times.add_span(branch, kind, self.ms_per_span);
         }
     }
-    fn take_ms(&mut self) -> f64 {
-        std::mem::take(&mut self.spans) as f64 * self.ms_per_span
+    fn take(&mut self) -> SpanTimes {
+        std::mem::take(&mut self.times)
     }
 }
 
@@ -143,6 +210,13 @@ pub struct ReplanRecord {
     pub gpu_ms: f64,
     pub gpu_ms_foreground: f64,
     pub gpu_ms_anticipatory: f64,
+    /// Per branch index: DiT time of the branch's step spans and of its prepare spans,
+    /// foreground + anticipatory (+ fallback) like `gpu_ms`; together they sum to `gpu_ms`
+    /// (up to float rounding).
+    #[serde(default)]
+    pub gpu_ms_step_by_branch: Vec<f64>,
+    #[serde(default)]
+    pub gpu_ms_prepare_by_branch: Vec<f64>,
     /// Set by the episode driver.
     pub o2a_ms: Option<f64>,
     pub layer_evals: usize,
@@ -290,6 +364,16 @@ pub struct ModeDetails {
     /// Per branch index: layer evaluations per replan (dense − skipped + prepare layers; their
     /// sum is `layer_evals_per_replan`).
     pub branch_layer_evals_per_replan: Vec<f64>,
+    /// Per branch index: step layer evaluations per replan (dense − skipped; the prepare layers
+    /// left out).
+    #[serde(default)]
+    pub branch_step_layer_evals_per_replan: Vec<f64>,
+    /// Per branch index: DiT ms per replan of the branch's step spans and of its prepare spans
+    /// (means over the replans; together they sum to `gpu_ms_per_replan` up to float rounding).
+    #[serde(default)]
+    pub branch_step_ms_per_replan: Vec<f64>,
+    #[serde(default)]
+    pub branch_prepare_ms_per_replan: Vec<f64>,
     pub prefixes_started: usize,
     pub prefixes_used: usize,
 }
@@ -317,8 +401,13 @@ impl ModeDetails {
             };
             d.branch_r_rr.push(ratio(get(&|c| c.rr_accepts), get(&|c| c.rr_attempts)));
             d.branch_skip_fraction.push(ratio(get(&|c| c.skipped_layers), get(&|c| c.dense_layers)));
-            let per_replan = get(&|c| c.layer_evals()) as f64 / records.len().max(1) as f64;
-            d.branch_layer_evals_per_replan.push(per_replan);
+            let n = records.len().max(1) as f64;
+            d.branch_layer_evals_per_replan.push(get(&|c| c.layer_evals()) as f64 / n);
+            d.branch_step_layer_evals_per_replan.push(get(&|c| c.dense_layers - c.skipped_layers) as f64 / n);
+            let ms =
+                |f: &dyn Fn(&ReplanRecord) -> &Vec<f64>| records.iter().filter_map(|r| f(r).get(b)).sum::<f64>() / n;
+            d.branch_step_ms_per_replan.push(ms(&|r| &r.gpu_ms_step_by_branch));
+            d.branch_prepare_ms_per_replan.push(ms(&|r| &r.gpu_ms_prepare_by_branch));
         }
         if !records.is_empty() {
             d.host_reads_per_replan = records.iter().map(|r| r.host_reads).sum::<usize>() as f64 / records.len() as f64;
@@ -326,6 +415,57 @@ impl ModeDetails {
         d.prefixes_started = records.iter().filter(|r| r.prefix_started).count();
         d.prefixes_used = records.iter().filter(|r| r.prefix_used).count();
         d
+    }
+}
+
+/// GPU time against the executed layer evaluations weighted by what a layer of each branch
+/// costs, a native run of the same bench being the cost reference: the issue's "GPU time per
+/// replan tracks the executed layer-evaluation count" checked per branch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CostWeighted {
+    /// Σ over branches of (native step ms per step layer evaluation × this mode's step layer
+    /// evaluations) + this mode's prepare ms, per replan.
+    pub expected_ms_per_replan: f64,
+    /// This mode's DiT ms per replan (Σ of its step and prepare ms).
+    pub measured_ms_per_replan: f64,
+    /// measured / expected − 1.
+    pub excess: f64,
+    /// Per branch: step ms per replan / native's (`None` where native has none).
+    pub branch_step_ms_vs_native: Vec<Option<f64>>,
+    /// Per branch: step layer evaluations per replan / native's (`None` where native has none).
+    pub branch_step_layers_vs_native: Vec<Option<f64>>,
+}
+
+impl ModeDetails {
+    /// The cost-weighted check of this mode against `native`; `None` where a branch ran step
+    /// layers that native did not (no cost per layer) or nothing is expected.
+    pub fn cost_weighted(&self, native: &ModeDetails) -> Option<CostWeighted> {
+        let n = self.branch_step_layer_evals_per_replan.len();
+        let at = |v: &[f64], b: usize| v.get(b).copied().unwrap_or(0.0);
+        let mut expected = 0.0;
+        let (mut ms_vs, mut layers_vs) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for b in 0..n {
+            let layers = at(&self.branch_step_layer_evals_per_replan, b);
+            let (native_layers, native_ms) =
+                (at(&native.branch_step_layer_evals_per_replan, b), at(&native.branch_step_ms_per_replan, b));
+            if native_layers > 0.0 {
+                expected += native_ms / native_layers * layers;
+            } else if layers > 0.0 {
+                return None;
+            }
+            expected += at(&self.branch_prepare_ms_per_replan, b);
+            let vs = |x: f64, native: f64| (native > 0.0).then(|| x / native);
+            ms_vs.push(vs(at(&self.branch_step_ms_per_replan, b), native_ms));
+            layers_vs.push(vs(layers, native_layers));
+        }
+        let measured: f64 = self.branch_step_ms_per_replan.iter().chain(&self.branch_prepare_ms_per_replan).sum();
+        (expected > 0.0).then(|| CostWeighted {
+            expected_ms_per_replan: expected,
+            measured_ms_per_replan: measured,
+            excess: measured / expected - 1.0,
+            branch_step_ms_vs_native: ms_vs,
+            branch_step_layers_vs_native: layers_vs,
+        })
     }
 }
 
@@ -392,6 +532,8 @@ pub fn native_layer_evals_per_replan(profile: &Profile, spec: &ModelSpec) -> usi
 
 #[cfg(test)]
 mod tests {
+    use std::time::Duration;
+
     use super::*;
 
     fn record(replan: usize, gpu: f64, prefix: (bool, bool), rr: (usize, usize, usize, usize)) -> ReplanRecord {
@@ -401,6 +543,8 @@ mod tests {
             gpu_ms: gpu,
             gpu_ms_foreground: gpu,
             gpu_ms_anticipatory: 0.0,
+            gpu_ms_step_by_branch: vec![gpu],
+            gpu_ms_prepare_by_branch: vec![0.0],
             o2a_ms: Some(gpu * 2.0),
             layer_evals: 10,
             branches: vec![BranchCounters {
@@ -490,17 +634,126 @@ mod tests {
     #[test]
     fn clocks() {
         let mut c = SpanClock::new(2.0);
-        c.begin();
+        c.begin(0, SpanKind::Step);
         c.end();
         c.end(); // unmatched end does not count
-        c.begin();
+        c.begin(0, SpanKind::Step);
         c.end();
-        assert_eq!(c.take_ms(), 4.0);
-        assert_eq!(c.take_ms(), 0.0);
+        assert_eq!(c.take().total_ms, 4.0);
+        assert_eq!(c.take(), SpanTimes::default());
         let mut w = WallClock::default();
-        w.begin();
+        w.begin(1, SpanKind::Prepare);
         std::thread::sleep(Duration::from_millis(2));
         w.end();
-        assert!(w.take_ms() >= 2.0);
+        w.end();
+        let t = w.take();
+        assert!(t.total_ms >= 2.0);
+        assert_eq!((t.step_ms.as_slice(), t.prepare_ms.len()), (&[][..], 2));
+        assert_eq!((t.prepare_ms[0], t.prepare_ms[1]), (0.0, t.total_ms));
+        assert_eq!(w.take().total_ms, 0.0);
+    }
+
+    /// Every span lands in its (branch, kind) and the split sums to the total.
+    #[test]
+    fn span_clock_splits_by_branch_and_kind() {
+        let mut c = SpanClock::new(1.5);
+        let spans = [
+            (1, SpanKind::Prepare),
+            (1, SpanKind::Step),
+            (1, SpanKind::Step),
+            (0, SpanKind::Step),
+            (2, SpanKind::Step),
+        ];
+        for (b, k) in spans {
+            c.begin(b, k);
+            c.end();
+        }
+        let t = c.take();
+        assert_eq!(t.step_ms, vec![1.5, 3.0, 1.5]);
+        assert_eq!(t.prepare_ms, vec![0.0, 1.5]);
+        assert_eq!(t.total_ms, 7.5);
+        assert_eq!(t.step_ms.iter().chain(&t.prepare_ms).sum::<f64>(), t.total_ms);
+        // Adding keeps the keys; padding adds empty branches only.
+        let mut sum = SpanTimes::default().with_branches(4);
+        sum.add(&t);
+        sum.add(&t);
+        assert_eq!(sum.step_ms, vec![3.0, 6.0, 3.0, 0.0]);
+        assert_eq!(sum.prepare_ms, vec![0.0, 3.0, 0.0, 0.0]);
+        assert_eq!(sum.total_ms, 15.0);
+        // A failed clock's NaN total carries over.
+        sum.add(&SpanTimes { total_ms: f64::NAN, ..Default::default() });
+        assert!(sum.total_ms.is_nan());
+    }
+
+    fn branch_record(step_ms: [f64; 2], prepare_ms: [f64; 2], dense: [usize; 2], skipped: [usize; 2]) -> ReplanRecord {
+        let mut r = record(0, 0.0, (false, false), (0, 0, 0, 0));
+        r.gpu_ms = step_ms.iter().chain(&prepare_ms).sum();
+        r.gpu_ms_step_by_branch = step_ms.to_vec();
+        r.gpu_ms_prepare_by_branch = prepare_ms.to_vec();
+        r.branches = (0..2)
+            .map(|b| BranchCounters {
+                dense_layers: dense[b],
+                skipped_layers: skipped[b],
+                prepare_layers: 30 * b,
+                prepare_calls: b,
+                ..Default::default()
+            })
+            .collect();
+        r
+    }
+
+    fn episode_of(records: Vec<ReplanRecord>) -> EpisodeReport {
+        EpisodeReport { episode: 0, records, trace: vec![], action_sq_err: 0.0, action_count: 0, success: None }
+    }
+
+    #[test]
+    fn details_split_time_and_step_layers_by_branch() {
+        let ep = episode_of(vec![
+            branch_record([30.0, 12.0], [0.0, 8.0], [300, 300], [0, 0]),
+            branch_record([10.0, 2.0], [0.0, 9.0], [150, 90], [50, 30]),
+        ]);
+        let d = ModeDetails::aggregate(std::slice::from_ref(&ep));
+        assert_eq!(d.branch_step_ms_per_replan, vec![20.0, 7.0]);
+        assert_eq!(d.branch_prepare_ms_per_replan, vec![0.0, 8.5]);
+        assert_eq!(d.branch_step_layer_evals_per_replan, vec![200.0, 180.0]);
+        assert_eq!(d.branch_layer_evals_per_replan, vec![200.0, 210.0]);
+        let m = ep.mode_report();
+        let split: f64 = d.branch_step_ms_per_replan.iter().chain(&d.branch_prepare_ms_per_replan).sum();
+        assert_eq!(split, m.gpu_ms_per_replan);
+        // Records of before the split (no per-branch times) count as 0.
+        let mut old = ep.records[0].clone();
+        old.gpu_ms_step_by_branch.clear();
+        old.gpu_ms_prepare_by_branch.clear();
+        let d = ModeDetails::aggregate(&[episode_of(vec![old])]);
+        assert_eq!((d.branch_step_ms_per_replan, d.branch_prepare_ms_per_replan), (vec![0.0, 0.0], vec![0.0, 0.0]));
+    }
+
+    /// The numbers of the Fast-WAM cost-weighted check (RESULTS run 10): video layer 0.282 ms,
+    /// action layer 0.117 ms, prefill 8.6 ms; stateful 101.5 video and 82.2 action step layers.
+    #[test]
+    fn cost_weighted_expectation() {
+        let details = |step_ms: [f64; 2], prepare: f64, layers: [f64; 2]| ModeDetails {
+            branch_step_ms_per_replan: step_ms.to_vec(),
+            branch_prepare_ms_per_replan: vec![0.0, prepare],
+            branch_step_layer_evals_per_replan: layers.to_vec(),
+            ..Default::default()
+        };
+        let native = details([300.0 * 0.282, 300.0 * 0.117], 8.6, [300.0, 300.0]);
+        let stateful = details([101.5 * 0.282 * 1.1, 82.2 * 0.117 * 1.05], 8.6, [101.5, 82.2]);
+        let c = stateful.cost_weighted(&native).unwrap();
+        let expected = 101.5 * 0.282 + 82.2 * 0.117 + 8.6;
+        assert!((c.expected_ms_per_replan - expected).abs() < 1e-9, "{c:?}");
+        let measured = 101.5 * 0.282 * 1.1 + 82.2 * 0.117 * 1.05 + 8.6;
+        assert!((c.measured_ms_per_replan - measured).abs() < 1e-9);
+        assert!((c.excess - (measured / expected - 1.0)).abs() < 1e-12);
+        let r = |v: &[Option<f64>], b: usize| v[b].unwrap();
+        assert!((r(&c.branch_step_ms_vs_native, 0) - 101.5 / 300.0 * 1.1).abs() < 1e-12);
+        assert!((r(&c.branch_step_ms_vs_native, 1) - 82.2 / 300.0 * 1.05).abs() < 1e-12);
+        assert!((r(&c.branch_step_layers_vs_native, 0) - 101.5 / 300.0).abs() < 1e-12);
+        // Native against itself: no excess.
+        assert!(native.cost_weighted(&native).unwrap().excess.abs() < 1e-12);
+        // Step layers of a branch native never ran have no cost per layer.
+        let none = details([0.0, 1.0], 0.0, [0.0, 10.0]);
+        assert_eq!(none.cost_weighted(&details([5.0, 0.0], 0.0, [10.0, 0.0])), None);
     }
 }

@@ -465,10 +465,40 @@ fn dit_time_counts_foreground_and_prefix_spans() {
         let prefixes = usize::from(rec.prefix_started) + usize::from(rec.unconsumed_prefix);
         assert_eq!(rec.gpu_ms_anticipatory, (anticipatory + prefixes) as f64);
         assert_eq!(rec.gpu_ms, rec.gpu_ms_foreground + rec.gpu_ms_anticipatory);
+        // By branch and kind: two spans per step, one per prepare call, in the branch's own
+        // entries; the split sums to the replan's GPU ms (the unconsumed prefix included).
+        let step: Vec<f64> = rec.branches.iter().map(|b| (2 * b.steps) as f64).collect();
+        let prepare: Vec<f64> = rec.branches.iter().map(|b| b.prepare_calls as f64).collect();
+        assert_eq!(rec.gpu_ms_step_by_branch, step, "replan {}", rec.replan);
+        assert_eq!(rec.gpu_ms_prepare_by_branch, prepare, "replan {}", rec.replan);
+        let split: f64 = rec.gpu_ms_step_by_branch.iter().chain(&rec.gpu_ms_prepare_by_branch).sum();
+        assert_eq!(split, rec.gpu_ms, "replan {}", rec.replan);
     }
+    assert!(report.records.last().unwrap().unconsumed_prefix, "the last record holds a prefix");
     let m = report.mode_report();
     let total: f64 = report.records.iter().map(|r| r.gpu_ms).sum();
     assert_eq!(m.gpu_ms_per_replan, total / report.records.len() as f64);
+    let d = ModeDetails::aggregate(std::slice::from_ref(&report));
+    let n = report.records.len() as f64;
+    let steps = |b: usize| report.records.iter().map(|r| 2 * r.branches[b].steps).sum::<usize>() as f64 / n;
+    assert_eq!(d.branch_step_ms_per_replan, vec![steps(0), steps(1)]);
+    let split: f64 = d.branch_step_ms_per_replan.iter().chain(&d.branch_prepare_ms_per_replan).sum();
+    assert!((split - m.gpu_ms_per_replan).abs() < 1e-9 * m.gpu_ms_per_replan, "{split} vs {}", m.gpu_ms_per_replan);
+}
+
+/// With the wall clock (the CPU default) the per-branch split also accounts for all of the
+/// replan's DiT time, and a branch without a prefill has only its (empty) prepare calls.
+#[test]
+fn wall_clock_split_sums_to_the_replan() {
+    for execution in [Execution::Synchronous, Execution::Concurrent] {
+        let r = run(TwoBranch::new(2), profile(TWO_PROFILE, &[]), 10, config(execution));
+        for rec in &r.report.records {
+            assert_eq!((rec.gpu_ms_step_by_branch.len(), rec.gpu_ms_prepare_by_branch.len()), (2, 2));
+            let split: f64 = rec.gpu_ms_step_by_branch.iter().chain(&rec.gpu_ms_prepare_by_branch).sum();
+            assert!(rec.gpu_ms > 0.0 && (split - rec.gpu_ms).abs() <= 1e-9 * rec.gpu_ms, "{rec:?}");
+            assert!(rec.gpu_ms_step_by_branch.iter().all(|&ms| ms > 0.0), "{rec:?}");
+        }
+    }
 }
 
 // ------------------------------------------------------------------ NaN safety
