@@ -57,6 +57,16 @@ fn ablation_writes_the_conventions_json_and_the_plot() {
     }
     for row in ["native", "stateful", "no_tr", "no_or", "no_rr"] {
         assert!(out.lines().any(|l| l.starts_with(&format!("{row} "))), "table row {row}:\n{out}");
+        // The per-branch DiT time of every mode; the cost-weighted check of every mode but native.
+        let line = |what: &str| out.lines().find(|l| l.starts_with(&format!("  {row:<8} {what}"))).map(str::to_string);
+        let paths = line("paths: ").unwrap_or_else(|| panic!("paths line of {row}:\n{out}"));
+        assert!(paths.contains("; DiT ms/replan by branch: steps "), "{paths}");
+        assert!(paths.split("; prepare ").nth(1).is_some_and(|p| p.split(", ").count() == 2), "{paths}");
+        let cost = line("GPU vs cost-weighted layer evals: ");
+        assert_eq!(cost.is_some(), row != "native", "{row}:\n{out}");
+        if let Some(cost) = cost {
+            assert!(cost.contains("by branch, steps ×native: ms "), "{cost}");
+        }
     }
 }
 

@@ -18,24 +18,44 @@ f = lambda v, n=1: "-" if v is None else f"{v:.{n}f}"
 pct = lambda v: "-" if v is None else f"{100*v:.1f}%"
 gib = lambda b: "-" if b is None else f"{b/2**30:.2f}"
 
+signed = lambda v: "-" if v is None else f"{100*v:+.1f}%"
+
+def branch_ms(g):
+    """`steps a, b; prepare x, y` (GPU ms per replan by branch) from a GPU JSON mode, if it has them."""
+    st, pr = (g or {}).get("branch_step_ms_per_replan"), (g or {}).get("branch_prepare_ms_per_replan")
+    if st is None or pr is None:
+        return "-"
+    return f"steps {', '.join(f(v) for v in st)}; prepare {', '.join(f(v) for v in pr)}"
+
+def cost_weighted(g):
+    """`+8.1% (ms/layers ×native: 0.37/0.34, 0.29/0.27)` from a GPU JSON mode, if it has the check."""
+    g = g or {}
+    if g.get("gpu_vs_cost_weighted_layers") is None:
+        return "-"
+    pairs = zip(g.get("branch_step_ms_vs_native") or [], g.get("branch_step_layers_vs_native") or [])
+    by = ", ".join(f"{f(a,2)}/{f(b,2)}" for a, b in pairs)
+    return signed(g["gpu_vs_cost_weighted_layers"]) + (f" (steps ms/layers ×native: {by})" if by else "")
+
 def bench_table(kind, title):
     print(f"\n### {title}\n")
-    print("| model | mode | GPU ms/replan mean | p50 | p95 | O2A ms mean | p50 | p95 | ×native (GPU) | layer evals/replan | ×native (layers) | GPU/layers − 1 | r_RR | skip | r_OR | coverage | action RMSE vs native |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| model | mode | GPU ms/replan mean | p50 | p95 | O2A ms mean | p50 | p95 | ×native (GPU) | layer evals/replan | ×native (layers) | GPU/layers − 1 | GPU ms/replan by branch | GPU/cost-weighted layers − 1 | r_RR | skip | r_OR | coverage | action RMSE vs native |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in REF:
         # run 2 named the (Cosmos-only) concurrent run `concurrent`
         j = load(f"{kind}_{m}.json") or (load("concurrent.json") if kind == "concurrent" and m == "cosmos" else None)
         if not j and kind in ("concurrent", "eager", "nolt"):
             continue
         if not j:
-            print(f"| {TITLE[m]} | (not run) |" + " |" * 15); continue
+            print(f"| {TITLE[m]} | (not run) |" + " |" * 17); continue
+        gj = load(f"{kind}_{m}-gpu.json") or (load("concurrent-gpu.json") if kind == "concurrent" and m == "cosmos" else None)
+        gm = (gj or {}).get("modes") or {}
         nat = j["modes"].get("native")
         for k, r in j["modes"].items():
             g = r["gpu_ms_per_replan"]; le = r["layer_evals_per_replan"]
             xg = g / nat["gpu_ms_per_replan"] if nat else None
             xl = le / nat["layer_evals_per_replan"] if nat and nat["layer_evals_per_replan"] else None
             dev = (xg / xl - 1) if xg and xl else None
-            print(f"| {TITLE[m]} | {k} | {f(g)} | {f(r['gpu_ms_p50'])} | {f(r['gpu_ms_p95'])} | {f(r['o2a_ms'])} | {f(r['o2a_ms_p50'])} | {f(r['o2a_ms_p95'])} | {f(xg,3)} | {f(le,1)} | {f(xl,3)} | {'-' if dev is None else f'{100*dev:+.1f}%'} | {pct(r['r_rr'])} | {pct(r['skip_fraction'])} | {pct(r['r_or'])} | {pct(r['coverage'])} | {'-' if r['action_rmse_vs_native'] is None else format(r['action_rmse_vs_native'], '.3e')} |")
+            print(f"| {TITLE[m]} | {k} | {f(g)} | {f(r['gpu_ms_p50'])} | {f(r['gpu_ms_p95'])} | {f(r['o2a_ms'])} | {f(r['o2a_ms_p50'])} | {f(r['o2a_ms_p95'])} | {f(xg,3)} | {f(le,1)} | {f(xl,3)} | {signed(dev)} | {branch_ms(gm.get(k))} | {cost_weighted(gm.get(k))} | {pct(r['r_rr'])} | {pct(r['skip_fraction'])} | {pct(r['r_or'])} | {pct(r['coverage'])} | {'-' if r['action_rmse_vs_native'] is None else format(r['action_rmse_vs_native'], '.3e')} |")
 
 def targets():
     print("\n### Against issue 9's targets (GPU ms per replan, H100 bf16 batch 1; forced paper rates for stateful)\n")

@@ -210,14 +210,19 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     println!();
     print!("{}", report::bench_table(&runs));
     println!();
+    let native = report::native_details(&runs);
     for run in &runs {
         println!(
-            "  {:<8} paths: {} ({:.1} s); layer evals/replan by branch: {}",
+            "  {:<8} paths: {} ({:.1} s); layer evals/replan by branch: {}; DiT ms/replan by branch: {}",
             run.mode.key(),
             report::paths_line(run),
             run.seconds,
-            report::branch_layers_line(run)
+            report::branch_layers_line(run),
+            report::branch_ms_line(run)
         );
+        if let Some(line) = report::cost_weighted_line(run, native.as_ref()) {
+            println!("  {:<8} {line}", run.mode.key());
+        }
     }
     print!("{}", report::gpu_lines(&runs, &gpu));
     if let Some(path) = &args.gpu_json {

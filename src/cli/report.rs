@@ -2,7 +2,7 @@
 
 use candle_core::Device;
 use serde_json::{json, Map, Value};
-use wamachine_stateful::{Mode, ModeReport};
+use wamachine_stateful::{CostWeighted, Mode, ModeDetails, ModeReport};
 
 use super::run::ModeRun;
 
@@ -201,6 +201,46 @@ pub fn branch_layers_line(run: &ModeRun) -> String {
     d.branch_layer_evals_per_replan.iter().map(|v| format!("{v:.1}")).collect::<Vec<_>>().join(", ")
 }
 
+/// DiT ms per replan of each branch's step spans and prepare spans, in branch order
+/// (`steps 40.1, 9.62; prepare 0.01, 8.60`).
+pub fn branch_ms_line(run: &ModeRun) -> String {
+    let d = run.details();
+    let list = |v: &[f64]| v.iter().map(|&x| ms(x)).collect::<Vec<_>>().join(", ");
+    format!("steps {}; prepare {}", list(&d.branch_step_ms_per_replan), list(&d.branch_prepare_ms_per_replan))
+}
+
+/// The details of the native mode, if it ran.
+pub fn native_details(runs: &[ModeRun]) -> Option<ModeDetails> {
+    runs.iter().find(|r| r.mode == Mode::Native).map(ModeRun::details)
+}
+
+/// The cost-weighted check of a non-native mode against the native run (`None` for native or
+/// without one): native's step ms per step layer evaluation of each branch × this mode's step
+/// layer evaluations, plus this mode's prepare ms.
+pub fn cost_weighted(run: &ModeRun, native: Option<&ModeDetails>) -> Option<CostWeighted> {
+    native.filter(|_| run.mode != Mode::Native).and_then(|n| run.details().cost_weighted(n))
+}
+
+/// `GPU vs cost-weighted layer evals: +8.1% (…); by branch, steps ×native: ms 0.372x vs layers
+/// 0.338x, …`, or `None` (see [`cost_weighted`]).
+pub fn cost_weighted_line(run: &ModeRun, native: Option<&ModeDetails>) -> Option<String> {
+    let c = cost_weighted(run, native)?;
+    let x = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}x"));
+    let branches = c
+        .branch_step_ms_vs_native
+        .iter()
+        .zip(&c.branch_step_layers_vs_native)
+        .map(|(m, l)| format!("ms {} vs layers {}", x(*m), x(*l)))
+        .collect::<Vec<_>>()
+        .join(", ");
+    Some(format!(
+        "GPU vs cost-weighted layer evals: {:+.1}% (expected {} of {} DiT ms/replan); by branch, steps ×native: {branches}",
+        100.0 * c.excess,
+        ms(c.expected_ms_per_replan),
+        ms(c.measured_ms_per_replan),
+    ))
+}
+
 /// The replan paths taken, e.g. `first 1, accepted_prefix 7, rejected_prefix 3, forced_refresh 1`.
 pub fn paths_line(run: &ModeRun) -> String {
     let d = run.details();
@@ -209,14 +249,29 @@ pub fn paths_line(run: &ModeRun) -> String {
 
 /// `{"model","device","card","modes":{key: facts}}`: the GPU facts of each mode (peak memory,
 /// driver calls; `gpu[i]` belongs to `runs[i]`), beside the CONVENTIONS bench JSON.
+///
+/// Each mode also gets its layer evaluations and DiT ms per replan by branch and, for a mode
+/// other than native when native ran, the cost-weighted check (`gpu_vs_cost_weighted_layers` =
+/// measured / expected − 1, see [`cost_weighted`]).
 pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Value>]) -> Value {
+    let native = native_details(runs);
     let modes: Map<String, Value> = runs
         .iter()
         .zip(gpu)
         .map(|(r, g)| {
             let mut g = g.clone().unwrap_or(Value::Null);
             if let Value::Object(m) = &mut g {
-                m.insert("branch_layer_evals_per_replan".into(), json!(r.details().branch_layer_evals_per_replan));
+                let d = r.details();
+                m.insert("branch_layer_evals_per_replan".into(), json!(d.branch_layer_evals_per_replan));
+                m.insert("branch_step_layer_evals_per_replan".into(), json!(d.branch_step_layer_evals_per_replan));
+                m.insert("branch_step_ms_per_replan".into(), json!(d.branch_step_ms_per_replan));
+                m.insert("branch_prepare_ms_per_replan".into(), json!(d.branch_prepare_ms_per_replan));
+                if let Some(c) = cost_weighted(r, native.as_ref()) {
+                    m.insert("gpu_vs_cost_weighted_layers".into(), json!(c.excess));
+                    m.insert("cost_weighted_expected_ms_per_replan".into(), json!(c.expected_ms_per_replan));
+                    m.insert("branch_step_ms_vs_native".into(), json!(c.branch_step_ms_vs_native));
+                    m.insert("branch_step_layers_vs_native".into(), json!(c.branch_step_layers_vs_native));
+                }
             }
             (r.mode.key().to_string(), g)
         })
@@ -266,4 +321,90 @@ pub fn gpu_lines(runs: &[ModeRun], gpu: &[Option<Value>]) -> String {
         ));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use wamachine_stateful::{BranchCounters, EpisodeReport, ReplanPath, ReplanRecord};
+
+    use super::*;
+
+    /// A mode of one replan with per-branch step ms, prepare ms and step layers (dense).
+    fn mode(mode: Mode, step_ms: [f64; 2], prepare_ms: [f64; 2], dense: [usize; 2]) -> ModeRun {
+        let record = ReplanRecord {
+            replan: 0,
+            path: ReplanPath::First,
+            gpu_ms: step_ms.iter().chain(&prepare_ms).sum(),
+            gpu_ms_foreground: step_ms.iter().chain(&prepare_ms).sum(),
+            gpu_ms_anticipatory: 0.0,
+            gpu_ms_step_by_branch: step_ms.to_vec(),
+            gpu_ms_prepare_by_branch: prepare_ms.to_vec(),
+            o2a_ms: None,
+            layer_evals: dense[0] + dense[1] + 30,
+            branches: (0..2)
+                .map(|b| BranchCounters {
+                    dense_layers: dense[b],
+                    prepare_calls: 1,
+                    prepare_layers: 30 * b,
+                    ..Default::default()
+                })
+                .collect(),
+            prefix_started: false,
+            prefix_used: false,
+            or_score: None,
+            kappa: 0,
+            host_reads: 0,
+            non_finite: vec![],
+            action_rmse_vs_native: None,
+            unconsumed_prefix: false,
+        };
+        let episode = EpisodeReport {
+            episode: 0,
+            records: vec![record],
+            trace: vec![],
+            action_sq_err: 0.0,
+            action_count: 0,
+            success: None,
+        };
+        ModeRun { mode, episodes: vec![episode], seconds: 0.0 }
+    }
+
+    #[test]
+    fn gpu_json_and_lines_split_by_branch_with_the_cost_weighted_check() {
+        // Native: video 0.3 ms per step layer, action 0.1; stateful: half the video layers at the
+        // native cost, a third of the action layers at 20 % more per layer.
+        let runs = [
+            mode(Mode::Native, [90.0, 30.0], [0.0, 9.0], [300, 300]),
+            mode(Mode::Stateful, [45.0, 12.0], [0.0, 9.0], [150, 100]),
+        ];
+        let gpu = [Some(json!({})), Some(json!({}))];
+        let j = gpu_json("fastwam", &Device::Cpu, &runs, &gpu);
+        let (n, s) = (&j["modes"]["native"], &j["modes"]["stateful"]);
+        assert_eq!(n["branch_step_ms_per_replan"], json!([90.0, 30.0]));
+        assert_eq!(n["branch_prepare_ms_per_replan"], json!([0.0, 9.0]));
+        assert_eq!(n["branch_step_layer_evals_per_replan"], json!([300.0, 300.0]));
+        assert_eq!(n["branch_layer_evals_per_replan"], json!([300.0, 330.0]));
+        assert!(n.get("gpu_vs_cost_weighted_layers").is_none(), "native is the reference");
+        // expected 150 × 0.3 + 100 × 0.1 + 9 = 64 ms, measured 66 ms
+        let expected = 150.0 * 0.3 + 100.0 * 0.1 + 9.0;
+        assert!((s["cost_weighted_expected_ms_per_replan"].as_f64().unwrap() - expected).abs() < 1e-9, "{s}");
+        let excess = s["gpu_vs_cost_weighted_layers"].as_f64().unwrap();
+        assert!((excess - (66.0 / expected - 1.0)).abs() < 1e-12, "{s}");
+        assert_eq!(s["branch_step_ms_vs_native"], json!([0.5, 0.4]));
+        let layers: Vec<f64> = serde_json::from_value(s["branch_step_layers_vs_native"].clone()).unwrap();
+        assert!((layers[0] - 0.5).abs() < 1e-12 && (layers[1] - 1.0 / 3.0).abs() < 1e-12);
+
+        assert_eq!(branch_ms_line(&runs[1]), "steps 45.0, 12.0; prepare 0.00, 9.00");
+        let native = native_details(&runs);
+        assert_eq!(cost_weighted_line(&runs[0], native.as_ref()), None);
+        assert_eq!(cost_weighted_line(&runs[1], None), None);
+        assert_eq!(
+            cost_weighted_line(&runs[1], native.as_ref()).unwrap(),
+            "GPU vs cost-weighted layer evals: +3.1% (expected 64.0 of 66.0 DiT ms/replan); by branch, steps ×native: \
+             ms 0.500x vs layers 0.500x, ms 0.400x vs layers 0.333x"
+        );
+        // On the CPU (no GPU facts) the modes stay null.
+        let cpu = gpu_json("fastwam", &Device::Cpu, &runs, &[None, None]);
+        assert!(cpu["modes"]["stateful"].is_null());
+    }
 }
