@@ -407,11 +407,20 @@ mod gpu {
         let bf = DType::BF16;
 
         // attention at the model shapes (+ masks, odd sizes, a strided q)
-        let attn_shapes: [(&str, usize, usize, usize, usize, usize, bool); 7] = [
+        // (the grids of the action and "split" shapes are small: keys split over blocks; those of
+        // the Cosmos shapes fill the GPU with 128-row blocks)
+        let attn_shapes: [(&str, usize, usize, usize, usize, usize, bool); 12] = [
             ("cosmos self 1764", 1, 16, 1764, 1764, 128, false),
             ("cosmos cross 1764x512", 1, 16, 1764, 512, 128, false),
             ("fastwam video 294 ffc-mask", 1, 24, 294, 294, 128, true),
             ("fastwam action 32x326", 1, 24, 32, 326, 128, false),
+            ("fastwam action cross 32x129", 1, 24, 32, 129, 128, false),
+            ("split masked 40x300 d64", 1, 2, 40, 300, 64, true),
+            ("split b2 h3 20x200 d32 mask", 2, 3, 20, 200, 32, true),
+            // grids that fill the GPU but run 64-row blocks (masked, D < 128: 128-row blocks
+            // measured 1.7x slower there)
+            ("full grid masked 300x200 d64", 1, 48, 300, 200, 64, true),
+            ("full grid b2 d32 mask 257x130", 2, 24, 257, 130, 32, true),
             ("motus joint 571", 1, 24, 571, 571, 128, false),
             ("golden-like b2 h4 48 d32 mask", 2, 4, 48, 48, 32, true),
             ("odd 77x50 d64 mask", 1, 3, 77, 50, 64, true),
@@ -434,13 +443,52 @@ mod gpu {
             let scale = 1.0 / (d as f64).sqrt();
             let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
             let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
+            let split = label.contains("action") || label.starts_with("split");
+            let wide = label.starts_with("cosmos");
+            let mut families = vec![Kernel::FlashAttention, Kernel::Softmax];
+            families.extend(split.then_some(Kernel::SplitKeys));
+            families.extend(wide.then_some(Kernel::FlashWide));
             cases.push(Case {
                 name: format!("attention {label} [{b},{h},{nq},{nk},{d}]"),
                 tol: 1.5e-2,
                 gpu: Box::new(move || nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale)),
                 cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
-                kernels: vec![Kernel::FlashAttention, Kernel::Softmax],
+                kernels: families,
             });
+            if wide {
+                // the same with 64-row blocks (the A/B of the 128-row ones)
+                let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
+                let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
+                cases.push(Case {
+                    name: format!("64-row blocks {label}"),
+                    tol: 1.5e-2,
+                    gpu: Box::new(move || {
+                        fused::set_enabled(Kernel::FlashWide, false);
+                        let r = nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale);
+                        fused::set_enabled(Kernel::FlashWide, true);
+                        r
+                    }),
+                    cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
+                    kernels: vec![Kernel::FlashAttention, Kernel::Softmax],
+                });
+            }
+            if split {
+                // the same without the key split (its A/B): one block per query block and head
+                let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
+                let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
+                cases.push(Case {
+                    name: format!("unsplit keys {label}"),
+                    tol: 1.5e-2,
+                    gpu: Box::new(move || {
+                        fused::set_enabled(Kernel::SplitKeys, false);
+                        let r = nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale);
+                        fused::set_enabled(Kernel::SplitKeys, true);
+                        r
+                    }),
+                    cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
+                    kernels: vec![Kernel::FlashAttention, Kernel::Softmax],
+                });
+            }
             if masked || label.starts_with("fastwam action") {
                 // the unfused fallback: cuBLAS logits + fused softmax
                 let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
@@ -511,7 +559,7 @@ mod gpu {
                     let k = Tensor::cat(&[&kpc, &koc.transpose(1, 2)?], 2)?;
                     nn::attention(&qc, &k, &Tensor::cat(&[&vpc, &voc], 2)?, None, s)
                 }),
-                kernels: vec![Kernel::FlashAttention],
+                kernels: vec![Kernel::FlashAttention, Kernel::SplitKeys],
             });
             let three = |rng: &mut SeededNoise| -> Result<(Vec<Tensor>, Vec<Tensor>)> {
                 let (mut g, mut c) = (Vec::new(), Vec::new());

@@ -259,8 +259,45 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
     x.transpose(1, 2)?.reshape((b, n, h * d))
 }
 
+/// How many key splits a flash launch of `blocks` blocks over `key_tiles` key tiles gets on a
+/// GPU with `sms` multiprocessors, and the key tiles per split: a grid that fills at least half
+/// the GPU is not split; otherwise the keys are spread over up to 2 blocks per multiprocessor
+/// (blocks × splits ≤ 2·`sms`; a flash block is small enough for several per SM), every split
+/// non-empty. `(1, key_tiles)` means no split.
+#[cfg(any(feature = "cuda", test))]
+pub(crate) fn key_splits(blocks: usize, key_tiles: usize, sms: usize) -> (usize, usize) {
+    if key_tiles < 2 || 2 * blocks > sms {
+        return (1, key_tiles);
+    }
+    let target = (2 * sms / blocks.max(1)).clamp(1, key_tiles);
+    let tiles = key_tiles.div_ceil(target);
+    (key_tiles.div_ceil(tiles), tiles)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn key_splits_fill_small_grids_and_leave_large_ones() {
+        use super::key_splits;
+        // Fast-WAM action self-attention on an H100: 24 heads x 1 query block, 326 keys = 6 tiles
+        assert_eq!(key_splits(24, 6, 132), (6, 1));
+        // its cross-attention: 129 text keys = 3 tiles
+        assert_eq!(key_splits(24, 3, 132), (3, 1));
+        // 60 blocks: 4 splits wanted, 2 tiles each, so 3 non-empty splits
+        assert_eq!(key_splits(60, 6, 132), (3, 2));
+        // a grid filling half the GPU, or a single key tile, is not split
+        assert_eq!(key_splits(120, 5, 132), (1, 5));
+        assert_eq!(key_splits(8, 1, 132), (1, 1));
+        // every split is non-empty and together they cover the keys exactly once
+        for blocks in 1..=66 {
+            for key_tiles in 1..=40 {
+                let (splits, tiles) = key_splits(blocks, key_tiles, 132);
+                assert!(splits >= 1 && (splits - 1) * tiles < key_tiles && splits * tiles >= key_tiles);
+                assert!(splits == 1 || blocks * splits <= 264, "{blocks} blocks x {splits} splits");
+            }
+        }
+    }
+
     use super::*;
 
     fn reference(

@@ -3,7 +3,7 @@
 //! [`super::fused`]) and returns a fresh contiguous tensor on the same device and stream.
 
 use candle_core::cuda_backend::cudarc::driver::{
-    CudaSlice, CudaView, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
+    sys, CudaSlice, CudaView, DevicePtr, DeviceRepr, LaunchConfig, PushKernelArg,
 };
 use candle_core::cuda_backend::{CudaDType, WrapErr};
 use candle_core::op::BackpropOp;
@@ -407,11 +407,32 @@ unsafe impl DeviceRepr for Segs {}
 /// Most segments per operand of [`flash_attention`].
 pub const MAX_JOINT_SEGMENTS: usize = 3;
 
+/// Where the split-key flash kernel writes its partial results (`struct Partial` of
+/// `flash_attn.cu`): O_s `[splits, B, H, Nq, D]` and lse_s `[splits, B, H, Nq]`, both f32.
+#[repr(C)]
+#[derive(Clone, Copy)]
+struct Partial {
+    o: u64,
+    lse: u64,
+    tiles: i32,
+    splits: i32,
+}
+
+// SAFETY: plain old data laid out as the kernel's `Partial` (#[repr(C)], device pointers as u64).
+unsafe impl DeviceRepr for Partial {}
+
+/// Query rows and keys of one flash block and key tile (`BM`, `BN` of `flash_attn.cu`).
+const FLASH_TILE: usize = 64;
+
 /// Fused attention of bf16 `q` `[B, H, Nq, D]`, `k`/`v` `[B, H, Nk, D]`, each given as up to
 /// [`MAX_JOINT_SEGMENTS`] segments concatenated along the token axis (read in place; head dim
 /// contiguous, any other strides; the caller checks that batch, heads and D agree), D ∈
 /// [`FLASH_HEAD_DIMS`], optional additive f32 `mask` `[Nq, Nk]` (last dim contiguous). Returns
-/// `[B, H, Nq, D]` as a transposed view of a contiguous `[B, Nq, H, D]`.
+/// `[B, H, Nq, D]` as a transposed view of a contiguous `[B, Nq, H, D]`. A grid too small for
+/// the GPU splits the keys over blocks and merges the partial softmaxes
+/// ([`super::attention::key_splits`], [`Kernel::SplitKeys`](super::fused::Kernel::SplitKeys));
+/// one that fills it with 128-row blocks uses them
+/// ([`Kernel::FlashWide`](super::fused::Kernel::FlashWide)).
 pub(crate) fn flash_attention(
     q: &[&Tensor],
     k: &[&Tensor],
@@ -426,7 +447,7 @@ pub(crate) fn flash_attention(
     let dev = cuda_device(q[0])?;
     let (b, h, _, d) = q[0].dims4()?;
     let tokens = |ts: &[&Tensor]| ts.iter().map(|t| t.dim(2)).sum::<Result<usize>>();
-    let nq = tokens(q)?;
+    let (nq, nk) = (tokens(q)?, tokens(k)?);
     let all: Vec<&Tensor> = q.iter().chain(k).chain(v).copied().collect();
     let storages: Vec<_> = all.iter().map(|t| t.storage_and_layout()).collect();
     let views: Vec<CudaView<bf16>> = storages.iter().map(|(s, l)| view::<bf16>(s, l)).collect::<Result<_>>()?;
@@ -448,26 +469,87 @@ pub(crate) fn flash_attention(
         Some((s, l)) => Some(view::<f32>(s, l)?),
         None => None,
     };
+    let mask_guard = mv.as_ref().map(|m| m.device_ptr(&stream));
+    // a null mask pointer when there is none (the kernels read it only with `has_mask`)
+    let mask_ptr: u64 = mask_guard.as_ref().map_or(0, |g| g.0);
     let mask_ld = mask.map_or(0i64, |m| m.layout().stride()[0] as i64);
     let mut out = unsafe { dev.alloc::<bf16>(b * nq * h * d)? };
-    let joint = if counts.iter().any(|&n| n > 1) { "joint_" } else { "" };
-    let f = dev.get_or_load_custom_func(&format!("flash_attn_{joint}bf16_d{d}"), FLASH_MODULE, FLASH_PTX)?;
     let (h32, has_mask) = (h as i32, i32::from(mask.is_some()));
     let scale_log2 = (scale * std::f64::consts::LOG2_E) as f32;
-    let mut bld = f.builder();
-    bld.arg(&qs).arg(&ks).arg(&vs);
-    match &mv {
-        Some(m) => bld.arg(m),
-        None => bld.arg(&views[0]),
+    use super::fused::{is_enabled, Kernel};
+    let q_blocks = nq.div_ceil(FLASH_TILE);
+    let sms = stream.context().attribute(sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT).w()?;
+    let sms = sms.max(1) as usize;
+    let (splits, tiles) = if is_enabled(Kernel::SplitKeys) {
+        super::attention::key_splits(q_blocks * h * b, nk.div_ceil(FLASH_TILE), sms)
+    } else {
+        (1, nk.div_ceil(FLASH_TILE))
     };
-    bld.arg(&mut out).arg(&h32).arg(&mask_ld).arg(&has_mask).arg(&scale_log2);
-    let cfg = LaunchConfig {
-        grid_dim: (nq.div_ceil(64) as u32, h as u32, b as u32),
-        block_dim: (128, 1, 1),
-        shared_mem_bytes: 0,
-    };
-    unsafe { bld.launch(cfg) }.w()?;
-    drop(ptrs);
+    // 128-row blocks where they still fill every multiprocessor: single segments, D = 128, no
+    // mask (measured on an H100, run 13: 1.25-1.33x faster at Cosmos's shapes, but 1.7x slower
+    // than 64-row blocks with a mask at D = 32 and 64)
+    let wide = splits == 1
+        && counts == [1, 1, 1]
+        && d == 128
+        && mask.is_none()
+        && is_enabled(Kernel::FlashWide)
+        && nq.div_ceil(2 * FLASH_TILE) * h * b >= sms;
+    if wide {
+        let f = dev.get_or_load_custom_func("flash_attn_wide_bf16_d128", FLASH_MODULE, FLASH_PTX)?;
+        // Q (128 rows) + K + V tiles (64 rows each), bf16, in dynamic shared memory
+        let smem = (4 * FLASH_TILE * d * 2) as u32;
+        f.set_attribute(sys::CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
+        let mut bld = f.builder();
+        bld.arg(&qs).arg(&ks).arg(&vs).arg(&mask_ptr);
+        bld.arg(&mut out).arg(&h32).arg(&mask_ld).arg(&has_mask).arg(&scale_log2);
+        let cfg = LaunchConfig {
+            grid_dim: (nq.div_ceil(2 * FLASH_TILE) as u32, h as u32, b as u32),
+            block_dim: (128, 1, 1),
+            shared_mem_bytes: smem,
+        };
+        unsafe { bld.launch(cfg) }.w()?;
+    } else if splits == 1 {
+        let joint = if counts.iter().any(|&n| n > 1) { "joint_" } else { "" };
+        let f = dev.get_or_load_custom_func(&format!("flash_attn_{joint}bf16_d{d}"), FLASH_MODULE, FLASH_PTX)?;
+        let mut bld = f.builder();
+        bld.arg(&qs).arg(&ks).arg(&vs).arg(&mask_ptr);
+        bld.arg(&mut out).arg(&h32).arg(&mask_ld).arg(&has_mask).arg(&scale_log2);
+        let cfg = LaunchConfig {
+            grid_dim: (q_blocks as u32, h as u32, b as u32),
+            block_dim: (128, 1, 1),
+            shared_mem_bytes: 0,
+        };
+        unsafe { bld.launch(cfg) }.w()?;
+    } else {
+        let rows = b * h * nq;
+        let part_o = unsafe { dev.alloc::<f32>(splits * rows * d)? };
+        let part_lse = unsafe { dev.alloc::<f32>(splits * rows)? };
+        let (po, pl) = (part_o.device_ptr(&stream), part_lse.device_ptr(&stream));
+        let part = Partial { o: po.0, lse: pl.0, tiles: tiles as i32, splits: splits as i32 };
+        let f = dev.get_or_load_custom_func(&format!("flash_attn_split_bf16_d{d}"), FLASH_MODULE, FLASH_PTX)?;
+        let mut bld = f.builder();
+        bld.arg(&qs).arg(&ks).arg(&vs).arg(&mask_ptr);
+        bld.arg(&h32).arg(&mask_ld).arg(&has_mask).arg(&scale_log2).arg(&part);
+        let cfg = LaunchConfig {
+            grid_dim: ((q_blocks * splits) as u32, h as u32, b as u32),
+            block_dim: (128, 1, 1),
+            shared_mem_bytes: 0,
+        };
+        unsafe { bld.launch(cfg) }.w()?;
+        let f = dev.get_or_load_custom_func(&format!("flash_combine_d{d}"), FLASH_MODULE, FLASH_PTX)?;
+        let (b32, nq32) = (b as i32, nq as i32);
+        let mut bld = f.builder();
+        bld.arg(&part).arg(&mut out).arg(&b32).arg(&h32).arg(&nq32);
+        let threads = rows * d / 4;
+        let cfg = LaunchConfig {
+            grid_dim: (threads.div_ceil(256) as u32, 1, 1),
+            block_dim: (256, 1, 1),
+            shared_mem_bytes: 0,
+        };
+        unsafe { bld.launch(cfg) }.w()?;
+        drop((po, pl));
+    }
+    drop((ptrs, mask_guard));
     Ok(wrap(out, &dev, (b, nq, h, d)).transpose(1, 2)?)
 }
 

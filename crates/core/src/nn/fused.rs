@@ -38,10 +38,16 @@ pub enum Kernel {
     /// bf16 linear as one cuBLASLt matmul: bias (+ GELU-tanh) in the epilogue, the fastest
     /// heuristic candidate per shape (timed at the warm-up).
     LtGemm = 256,
+    /// Flash attention on a grid too small to fill the GPU splits the keys over blocks and
+    /// merges the partial softmaxes (flash-decoding; Fast-WAM's 32 action queries).
+    SplitKeys = 512,
+    /// Flash attention on grids that fill the GPU: 128 query rows per block, each warp two
+    /// 16-row MMA tiles that share every K/V fragment it reads (Cosmos's 1764 tokens).
+    FlashWide = 1024,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 9] = [
+    pub const ALL: [Kernel; 11] = [
         Kernel::FlashAttention,
         Kernel::Softmax,
         Kernel::LayerNorm,
@@ -51,6 +57,8 @@ impl Kernel {
         Kernel::BiasAct,
         Kernel::Rope,
         Kernel::LtGemm,
+        Kernel::SplitKeys,
+        Kernel::FlashWide,
     ];
 
     pub fn name(self) -> &'static str {
@@ -64,6 +72,8 @@ impl Kernel {
             Kernel::BiasAct => "bias_act",
             Kernel::Rope => "rope",
             Kernel::LtGemm => "lt_gemm",
+            Kernel::SplitKeys => "split_keys",
+            Kernel::FlashWide => "flash_wide",
         }
     }
 
