@@ -11,20 +11,22 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
 use candle_core::Device;
-use wamachine_stateful::{Engine, SpanKind, SpanTimes, WamModel};
+use wamachine_stateful::{Engine, WamModel};
+#[cfg(any(feature = "cuda", test))]
+use wamachine_stateful::{SpanKind, SpanTimes};
 
 /// The keys of the spans a device clock opened, paired in order with the spans' times at the
 /// take: the key side of `CudaClock` (testable without a device). `begun`/`ended` follow the
 /// device clock's own `begin`/`end`, told whether those opened / completed a span, so that the
 /// keys are exactly the spans the device clock will time.
 #[derive(Debug, Default)]
-#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+#[cfg(any(feature = "cuda", test))]
 struct SpanKeys {
     open: Option<(usize, SpanKind)>,
     done: Vec<(usize, SpanKind)>,
 }
 
-#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+#[cfg(any(feature = "cuda", test))]
 impl SpanKeys {
     /// After the device clock's `begin`; `opened`: it opened a span (not already open, recorded).
     fn begun(&mut self, branch: usize, kind: SpanKind, opened: bool) {
