@@ -455,56 +455,41 @@ mod gpu {
                 cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
                 kernels: families,
             });
-            if wide {
-                // the same with 64-row blocks (the A/B of the 128-row ones)
+            // the same call with one kernel family off: a same-call A/B
+            let mut without = |off: Kernel, name: String, kernels: Vec<Kernel>| {
                 let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
                 let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
                 cases.push(Case {
-                    name: format!("64-row blocks {label}"),
+                    name,
                     tol: 1.5e-2,
                     gpu: Box::new(move || {
-                        fused::set_enabled(Kernel::FlashWide, false);
+                        fused::set_enabled(off, false);
                         let r = nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale);
-                        fused::set_enabled(Kernel::FlashWide, true);
+                        fused::set_enabled(off, true);
                         r
                     }),
                     cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
-                    kernels: vec![Kernel::FlashAttention, Kernel::Softmax],
+                    kernels,
                 });
+            };
+            if wide {
+                without(
+                    Kernel::FlashWide,
+                    format!("64-row blocks {label}"),
+                    vec![Kernel::FlashAttention, Kernel::Softmax],
+                );
             }
             if split {
-                // the same without the key split (its A/B): one block per query block and head
-                let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
-                let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
-                cases.push(Case {
-                    name: format!("unsplit keys {label}"),
-                    tol: 1.5e-2,
-                    gpu: Box::new(move || {
-                        fused::set_enabled(Kernel::SplitKeys, false);
-                        let r = nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale);
-                        fused::set_enabled(Kernel::SplitKeys, true);
-                        r
-                    }),
-                    cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
-                    kernels: vec![Kernel::FlashAttention, Kernel::Softmax],
-                });
+                // one block per query block and head
+                without(
+                    Kernel::SplitKeys,
+                    format!("unsplit keys {label}"),
+                    vec![Kernel::FlashAttention, Kernel::Softmax],
+                );
             }
             if masked || label.starts_with("fastwam action") {
                 // the unfused fallback: cuBLAS logits + fused softmax
-                let (qg2, kg2, vg2, mg2) = (qg.clone(), kg.clone(), vg.clone(), mask_g.clone());
-                let (qc2, kc2, vc2, mc2) = (qc.clone(), kc.clone(), vc.clone(), mask_c.clone());
-                cases.push(Case {
-                    name: format!("softmax path {label}"),
-                    tol: 1.5e-2,
-                    gpu: Box::new(move || {
-                        fused::set_enabled(Kernel::FlashAttention, false);
-                        let r = nn::attention(&qg2, &kg2, &vg2, mg2.as_ref(), scale);
-                        fused::set_enabled(Kernel::FlashAttention, true);
-                        r
-                    }),
-                    cpu: Box::new(move || nn::attention(&qc2, &kc2, &vc2, mc2.as_ref(), scale)),
-                    kernels: vec![Kernel::Softmax],
-                });
+                without(Kernel::FlashAttention, format!("softmax path {label}"), vec![Kernel::Softmax]);
             }
         }
         // strided q: [B, N, H, d] viewed as [B, H, N, d]

@@ -550,7 +550,7 @@ pub(crate) fn flash_attention(
         drop((po, pl));
     }
     drop((ptrs, mask_guard));
-    Ok(wrap(out, &dev, (b, nq, h, d)).transpose(1, 2)?)
+    wrap(out, &dev, (b, nq, h, d)).transpose(1, 2)
 }
 
 /// Enqueues the empty marker kernel `dit_span_begin` or `dit_span_end` (kernel traces).
