@@ -42,7 +42,7 @@ cat .gpu/BUILD_INFO 2>/dev/null | tee -a "$RES/card.txt"
 declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816"
                    [fastwam]="--set or.force=rate:0.835 --set rr.force=rate:0.792"
                    [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
-declare -A EST=( [kernels]=30 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
+declare -A EST=( [kernels]=45 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [concurrent_cosmos]=40 [concurrent_fastwam]=60 [concurrent_motus]=70
                  [eager_cosmos]=20 [eager_fastwam]=35 [eager_motus]=35
                  [bench_cosmos]=80 [bench_fastwam]=150 [bench_motus]=160
