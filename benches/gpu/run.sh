@@ -88,7 +88,7 @@ for s in $sections; do
     natural_*) m=${s#natural_}; bench "$s" --model "$m" --mode stateful --replans 50; rc=$? ;;
     nocache_*) m=${s#nocache_}; WAMACHINE_PARAM_CACHE=0 bench "$s" --model "$m" --mode native --replans 10; rc=$? ;;
     # the cuBLASLt A/B: native with lt_gemm off (GEMM + fused bias kernel, as before it)
-    nolt_*) m=${s#nolt_}; nolt=$(echo "${WAMACHINE_FUSED:-attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope}" | tr , '\n' | grep -vx lt_gemm | paste -sd,)
+    nolt_*) m=${s#nolt_}; nolt=$(echo "${WAMACHINE_FUSED:-attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope,split_keys,flash_wide}" | tr , '\n' | grep -vx lt_gemm | paste -sd,)
       WAMACHINE_FUSED="$nolt" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
     eager_*) m=${s#eager_}; bench "$s" --model "$m" --mode native --replans 20 --no-cuda-graphs; rc=$? ;;
     # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
