@@ -25,7 +25,9 @@ use crate::error::{During, EngineError, Result};
 use crate::machine::{
     Decision, PathKind, PrefixOutcome, RefreshReason, ReplanMachine, ReplanStart, RrDecision, TraceEvent, Verdict,
 };
-use crate::metrics::{BranchCounters, DitClock, ReplanPath, ReplanRecord, SpanKind, SpanTimes, WallClock};
+use crate::metrics::{
+    add_by_branch, BranchCounters, DitClock, ReplanPath, ReplanRecord, SpanKind, SpanTimes, WallClock,
+};
 use crate::model::{BranchSample, Observation, StepInput, TrackInput, WamModel};
 use crate::noise::{forced_verdict, replan_noise};
 use crate::observation_rebind::{consistency, OrGate};
@@ -308,15 +310,11 @@ impl<M: WamModel> Engine<M> {
     pub fn end_episode(&mut self) -> (Vec<ReplanRecord>, Vec<TraceEvent>) {
         let pending = std::mem::replace(&mut self.next, Tally::new(self.model.spec().branches.len()));
         if let Some(last) = self.records.last_mut() {
-            let unconsumed = pending.gpu_anticipatory.with_branches(last.branches.len());
+            let unconsumed = &pending.gpu_anticipatory;
             last.gpu_ms += unconsumed.total_ms;
             last.gpu_ms_anticipatory += unconsumed.total_ms;
-            for (t, u) in last.gpu_ms_step_by_branch.iter_mut().zip(&unconsumed.step_ms) {
-                *t += u;
-            }
-            for (t, u) in last.gpu_ms_prepare_by_branch.iter_mut().zip(&unconsumed.prepare_ms) {
-                *t += u;
-            }
+            add_by_branch(&mut last.gpu_ms_step_by_branch, &unconsumed.step_ms);
+            add_by_branch(&mut last.gpu_ms_prepare_by_branch, &unconsumed.prepare_ms);
             last.host_reads += pending.host_reads;
             for (c, p) in last.branches.iter_mut().zip(&pending.branches) {
                 add_counters(c, p);
@@ -442,14 +440,15 @@ impl<M: WamModel> Engine<M> {
         self.last = Some(LastReplan { cond, samples, observation: observation.clone() });
 
         let foreground = self.clock.take();
-        let mut times = foreground.clone().with_branches(nb);
+        let gpu_ms_foreground = foreground.total_ms;
+        let mut times = foreground.with_branches(nb);
         times.add(&tally.gpu_anticipatory);
         let layer_evals = tally.branches.iter().map(|b| b.layer_evals()).sum();
         let record = ReplanRecord {
             replan: t,
             path,
-            gpu_ms: foreground.total_ms + tally.gpu_anticipatory.total_ms,
-            gpu_ms_foreground: foreground.total_ms,
+            gpu_ms: times.total_ms,
+            gpu_ms_foreground,
             gpu_ms_anticipatory: tally.gpu_anticipatory.total_ms,
             gpu_ms_step_by_branch: times.step_ms,
             gpu_ms_prepare_by_branch: times.prepare_ms,

@@ -68,7 +68,8 @@ pub struct SpanTimes {
     pub prepare_ms: Vec<f64>,
 }
 
-fn add_by_branch(to: &mut Vec<f64>, from: &[f64]) {
+/// `to[b] += from[b]` for every branch of `from` (`to` grows to `from`'s length).
+pub(crate) fn add_by_branch(to: &mut Vec<f64>, from: &[f64]) {
     if to.len() < from.len() {
         to.resize(from.len(), 0.0);
     }
