@@ -165,6 +165,59 @@ extern "C" __global__ void gated_add_f32_bf16(const float* h, const float* gate,
   gated_add<float, __nv_bfloat16>(h, gate, v, y, d, rows_per_group, mod_ld);
 }
 
+namespace {
+// 8 consecutive elements as f32: one 16-byte load for bf16, two for f32 (16-byte aligned)
+__device__ __forceinline__ void load8f(const float* p, float* v) {
+  *reinterpret_cast<float4*>(v) = *reinterpret_cast<const float4*>(p);
+  *reinterpret_cast<float4*>(v + 4) = *reinterpret_cast<const float4*>(p + 4);
+}
+__device__ __forceinline__ void load8f(const __nv_bfloat16* p, float* v) {
+  __nv_bfloat16 b[8];
+  *reinterpret_cast<uint4*>(b) = *reinterpret_cast<const uint4*>(p);
+#pragma unroll
+  for (int e = 0; e < 8; ++e) v[e] = __bfloat162float(b[e]);
+}
+__device__ __forceinline__ void store8f(float* p, const float* v) {
+  *reinterpret_cast<float4*>(p) = *reinterpret_cast<const float4*>(v);
+  *reinterpret_cast<float4*>(p + 4) = *reinterpret_cast<const float4*>(v + 4);
+}
+__device__ __forceinline__ void store8f(__nv_bfloat16* p, const float* v) {
+  __nv_bfloat16 b[8];
+#pragma unroll
+  for (int e = 0; e < 8; ++e) b[e] = __float2bfloat16_rn(v[e]);
+  *reinterpret_cast<uint4*>(p) = *reinterpret_cast<const uint4*>(b);
+}
+
+// gated_add with 8 consecutive columns per thread, the same fmaf per element (bit-identical to
+// gated_add). Needs d and mod_ld multiples of 8 and h, gate, v 16-byte aligned (checked by the
+// caller). Grid: x = row, y = block of blockDim.x · 8 columns.
+template <typename T, typename V>
+__device__ __forceinline__ void gated_add8(const T* __restrict__ h, const T* __restrict__ gate,
+                                           const V* __restrict__ v, T* __restrict__ y, uint32_t d,
+                                           uint32_t rows_per_group, uint64_t mod_ld) {
+  const uint32_t c = (blockIdx.y * blockDim.x + threadIdx.x) * 8;
+  if (c >= d) return;
+  const uint64_t i = (uint64_t)blockIdx.x * d + c;
+  const uint64_t m = (uint64_t)(blockIdx.x / rows_per_group) * mod_ld + c;
+  float a[8], g[8], b[8];
+  load8f(h + i, a);
+  load8f(gate + m, g);
+  load8f(v + i, b);
+#pragma unroll
+  for (int e = 0; e < 8; ++e) a[e] = fmaf(g[e], b[e], a[e]);
+  store8f(y + i, a);
+}
+}  // namespace
+
+#define GATED_ADD8(NAME, T, V)                                                                                  \
+  extern "C" __global__ void NAME(const T* h, const T* gate, const V* v, T* y, uint32_t d,                      \
+                                  uint32_t rows_per_group, uint64_t mod_ld) {                                   \
+    gated_add8<T, V>(h, gate, v, y, d, rows_per_group, mod_ld);                                                 \
+  }
+GATED_ADD8(gated_add_f32_v8, float, float)
+GATED_ADD8(gated_add_bf16_v8, __nv_bfloat16, __nv_bfloat16)
+GATED_ADD8(gated_add_f32_bf16_v8, float, __nv_bfloat16)
+
 // act_*: y = act(x) over n contiguous elements (no bias), 8 per thread (one 16-byte load for
 // bf16; a multiple of 8 and 16-byte aligned, checked by the caller).
 template <typename T>

@@ -255,10 +255,11 @@ RMS_ENTRY(rms_norm_bf16_bf16, __nv_bfloat16, __nv_bfloat16)
 
 // ---------------------------------------------------------------------------------------------
 // qk_norm_rope_*: the q/k path of the DiT attentions in one pass over a projection output
-// x [rows = B·N, H·d] (contiguous): RMSNorm per head (w [d]) or across all heads (w [H·d]), then
+// x [rows = B·N, H·d] (rows x_ld elements apart: a column block of a fused q/k/v output when
+// x_ld > H·d): RMSNorm per head (w [d]) or across all heads (w [H·d]), then
 // optionally RoPE with f32 tables cos/sin [N, d/2] (rope 1 = halves: j with j + d/2, 2 =
 // interleaved: 2j with 2j + 1), f32 inside, one rounding. y has x's layout [B, N, H, d]: the
-// caller views it as heads [B, H, N, d] without a copy.
+// caller views it as heads [B, H, N, d] without a copy (y is contiguous, whatever x_ld).
 // One block of 4 warps per token row; warp w owns heads w, w + 4, …; each lane owns d/32
 // consecutive channels of a head (d ∈ {32, 64, 128, 256}, H ≤ 32).
 namespace {
@@ -268,14 +269,14 @@ constexpr int QK_MAX_E = 8;
 template <typename T, typename W>
 __device__ __forceinline__ void qk_norm_rope_row(const T* __restrict__ x, T* __restrict__ y, const W* __restrict__ w,
                                                  const float* __restrict__ cos_t, const float* __restrict__ sin_t,
-                                                 uint32_t n_tokens, uint32_t heads, uint32_t d, uint32_t full_width,
-                                                 uint32_t rope, float eps) {
+                                                 uint64_t x_ld, uint32_t n_tokens, uint32_t heads, uint32_t d,
+                                                 uint32_t full_width, uint32_t rope, float eps) {
   __shared__ float red[THREADS / 32];
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
   const uint64_t row = blockIdx.x;
   const uint32_t tok = (uint32_t)(row % n_tokens);
   const uint32_t e_per = d / 32;
-  const uint64_t base = row * (uint64_t)heads * d;
+  const uint64_t base = row * (uint64_t)heads * d, x_base = row * x_ld;
   float v[QK_MAX_HEADS_PER_WARP][QK_MAX_E];
   float ss[QK_MAX_HEADS_PER_WARP];
   float tot = 0.f;
@@ -286,7 +287,7 @@ __device__ __forceinline__ void qk_norm_rope_row(const T* __restrict__ x, T* __r
 #pragma unroll
     for (int e = 0; e < QK_MAX_E; ++e) {
       float a = 0.f;
-      if (head < heads && (uint32_t)e < e_per) a = to_f(x[base + head * d + lane * e_per + e]);
+      if (head < heads && (uint32_t)e < e_per) a = to_f(x[x_base + head * d + lane * e_per + e]);
       v[hh][e] = a;
       ss[hh] += a * a;
     }
@@ -353,19 +354,19 @@ __device__ __forceinline__ void qk_norm_rope_row(const T* __restrict__ x, T* __r
 // qk_norm_rope_*_v8: the same computation with each thread owning runs of 8 consecutive channels
 // (d/8 consecutive lanes per head; RMS per head by a shuffle over those lanes, halves-RoPE
 // partners L/2 lanes apart, interleaved pairs inside a run). Needs H·d <= 4096 and 16-byte
-// aligned x, w and tables (checked by the launcher).
+// aligned x rows, w and tables (checked by the launcher).
 namespace {
 template <typename T, typename W>
 __device__ __forceinline__ void qk_norm_rope_row_v8(const T* __restrict__ x, T* __restrict__ y,
                                                     const W* __restrict__ w, const float* __restrict__ cos_t,
-                                                    const float* __restrict__ sin_t, uint32_t n_tokens,
-                                                    uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope,
-                                                    float eps) {
+                                                    const float* __restrict__ sin_t, uint64_t x_ld,
+                                                    uint32_t n_tokens, uint32_t heads, uint32_t d,
+                                                    uint32_t full_width, uint32_t rope, float eps) {
   __shared__ float red[THREADS / 32];
   const uint64_t row = blockIdx.x;
   const uint32_t tok = (uint32_t)(row % n_tokens);
   const uint32_t lanes = d / 8, runs = heads * lanes, half = d / 2;
-  const uint64_t base = row * (uint64_t)heads * d;
+  const uint64_t base = row * (uint64_t)heads * d, x_base = row * x_ld;
   float v[V8_MAX_RUNS][8];
   float ss[V8_MAX_RUNS];
   float tot = 0.f;
@@ -374,7 +375,7 @@ __device__ __forceinline__ void qk_norm_rope_row_v8(const T* __restrict__ x, T* 
     const uint32_t r = threadIdx.x + i * THREADS;
     ss[i] = 0.f;
     if (r < runs) {
-      load8(x + base + r * 8, v[i]);
+      load8(x + x_base + r * 8, v[i]);
 #pragma unroll
       for (int e = 0; e < 8; ++e) ss[i] += v[i][e] * v[i][e];
     } else {
@@ -428,14 +429,14 @@ __device__ __forceinline__ void qk_norm_rope_row_v8(const T* __restrict__ x, T* 
 
 #define QK_ENTRY(NAME, T, W)                                                                                       \
   extern "C" __global__ void __launch_bounds__(THREADS)                                                            \
-      NAME(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint32_t n_tokens, uint32_t heads, \
-           uint32_t d, uint32_t full_width, uint32_t rope, float eps) {                                            \
-    qk_norm_rope_row<T, W>(x, y, w, cos_t, sin_t, n_tokens, heads, d, full_width, rope, eps);                      \
+      NAME(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint64_t x_ld, uint32_t n_tokens,  \
+           uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope, float eps) {                            \
+    qk_norm_rope_row<T, W>(x, y, w, cos_t, sin_t, x_ld, n_tokens, heads, d, full_width, rope, eps);                \
   }                                                                                                                \
   extern "C" __global__ void __launch_bounds__(THREADS)                                                            \
-      NAME##_v8(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint32_t n_tokens,            \
-                uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope, float eps) {                       \
-    qk_norm_rope_row_v8<T, W>(x, y, w, cos_t, sin_t, n_tokens, heads, d, full_width, rope, eps);                   \
+      NAME##_v8(const T* x, T* y, const W* w, const float* cos_t, const float* sin_t, uint64_t x_ld,                \
+                uint32_t n_tokens, uint32_t heads, uint32_t d, uint32_t full_width, uint32_t rope, float eps) {    \
+    qk_norm_rope_row_v8<T, W>(x, y, w, cos_t, sin_t, x_ld, n_tokens, heads, d, full_width, rope, eps);             \
   }
 QK_ENTRY(qk_norm_rope_f32_f32, float, float)
 QK_ENTRY(qk_norm_rope_bf16_f32, __nv_bfloat16, float)

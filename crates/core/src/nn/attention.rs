@@ -14,6 +14,21 @@ pub struct KvCache {
     pub v: Tensor,
 }
 
+impl KvCache {
+    /// The same keys and values, each in a buffer of its own: a head view of a `[B, N, H, d]`
+    /// buffer is kept as is, any other (v of [`split_qkv`], a view into a fused q/k/v output,
+    /// which would keep the whole output alive) is copied into one, viewed as heads.
+    pub fn compact(&self) -> Result<Self> {
+        let own = |t: &Tensor| -> Result<Tensor> {
+            match crate::layout::dense_order(t) {
+                Some(_) => Ok(t.clone()),
+                None => t.transpose(1, 2)?.contiguous()?.transpose(1, 2),
+            }
+        };
+        Ok(Self { k: own(&self.k)?, v: own(&self.v)? })
+    }
+}
+
 /// `softmax(q·kᵀ·scale + mask)·v` per head, `q` `[B, H, Nq, d]`, `k`/`v` `[B, H, Nk, d]`.
 ///
 /// `mask` is additive (0 where attending is allowed, −∞ elsewhere), broadcastable to
@@ -184,6 +199,30 @@ pub fn split_heads_lazy(x: &Tensor, heads: usize) -> Result<Tensor> {
     split_heads(x, heads)
 }
 
+/// The q, k and v column blocks of a fused projection output `y = u·[W_q; W_k; W_v]ᵀ + b`
+/// `[B, N, 3·C]`: q and k as `[B, N, C]` views (for [`norm_rope_heads`], which reads them in
+/// place on CUDA), v split into `heads` as [`split_heads_lazy`] does (on CUDA with batch 1 a
+/// `[B, H, N, d]` view into `y`, elsewhere contiguous).
+pub fn split_qkv(y: &Tensor, heads: usize) -> Result<(Tensor, Tensor, Tensor)> {
+    let c = y.dim(2)? / 3;
+    Ok((y.narrow(2, 0, c)?, y.narrow(2, c, c)?, column_heads(y, 3, 2, heads)?))
+}
+
+/// Column block `index` of `parts` equal blocks of `y` `[B, N, parts·C]`, split into `heads`
+/// as [`split_heads_lazy`] does: on CUDA with batch 1 a `[B, H, N, d]` view into `y`,
+/// elsewhere contiguous.
+pub fn column_heads(y: &Tensor, parts: usize, index: usize, heads: usize) -> Result<Tensor> {
+    let (b, n, width) = y.dims3()?;
+    if index >= parts || !width.is_multiple_of(parts * heads) {
+        candle_core::bail!("column_heads: block {index} of {parts} of {width} channels in {heads} heads");
+    }
+    let c = width / parts;
+    if y.device().is_cuda() && b == 1 && y.is_contiguous() {
+        return y.reshape((b, n, parts, heads, c / heads))?.narrow(2, index, 1)?.squeeze(2)?.transpose(1, 2);
+    }
+    split_heads(&y.narrow(2, index * c, c)?, heads)
+}
+
 /// The q/k path of the DiT attentions: `[B, N, H·d]` → heads `[B, H, N, d]` of `RMS(x)` (per
 /// head when `norm` has d weights, across all heads when it has H·d), rotated by `rope` (f32
 /// math) when given.
@@ -230,8 +269,10 @@ pub fn norm_rope_heads(
                 }
                 None => None,
             };
+            // a column block of a fused q/k/v output is read where it lies
+            let x = if crate::layout::row_stride(x).is_some() { x.clone() } else { x.contiguous()? };
             let y = super::cuda_kernels::qk_norm_rope(
-                &x.contiguous()?,
+                &x,
                 heads,
                 &norm.weight().contiguous()?,
                 norm.eps(),
@@ -263,7 +304,9 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
 /// GPU with `sms` multiprocessors, and the key tiles per split: a grid that fills at least half
 /// the GPU is not split; otherwise the keys are spread over up to 2 blocks per multiprocessor
 /// (blocks × splits ≤ 2·`sms`; a flash block is small enough for several per SM), every split
-/// non-empty. `(1, key_tiles)` means no split.
+/// non-empty. `(1, key_tiles)` means no split. (Splitting grids of one block per SM as well
+/// measured slower on an H100: Fast-WAM's video attention 0.034 against 0.030 ms, its
+/// cross-attention 0.028 against 0.018.)
 #[cfg(any(feature = "cuda", test))]
 pub(crate) fn key_splits(blocks: usize, key_tiles: usize, sms: usize) -> (usize, usize) {
     if key_tiles < 2 || 2 * blocks > sms {
@@ -277,6 +320,42 @@ pub(crate) fn key_splits(blocks: usize, key_tiles: usize, sms: usize) -> (usize,
 #[cfg(test)]
 mod tests {
     #[test]
+    fn split_qkv_and_column_heads_are_the_blocks_split_into_heads() {
+        use super::*;
+        use candle_core::Device;
+        let (b, n, heads, d) = (2, 5, 3, 4);
+        let c = heads * d;
+        let y = Tensor::arange(0f32, (b * n * 3 * c) as f32, &Device::Cpu).unwrap().reshape((b, n, 3 * c)).unwrap();
+        let (q, k, v) = split_qkv(&y, heads).unwrap();
+        let block = |i: usize| y.narrow(2, i * c, c).unwrap();
+        let same = |a: &Tensor, e: &Tensor| {
+            assert_eq!(a.dims(), e.dims());
+            assert_eq!(
+                a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                e.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            );
+        };
+        same(&q, &block(0));
+        same(&k, &block(1));
+        same(&v, &split_heads(&block(2), heads).unwrap());
+        // q and k are read in place: rows 3C apart
+        assert_eq!(crate::layout::row_stride(&q), Some(3 * c));
+        same(&column_heads(&y, 3, 1, heads).unwrap(), &split_heads(&block(1), heads).unwrap());
+        let e = column_heads(&y, 3, 3, heads).unwrap_err().to_string();
+        assert!(e.contains("block 3 of 3"), "{e}");
+        assert!(split_qkv(&y.narrow(2, 0, 3 * c - 3).unwrap(), heads).is_err());
+        // a compacted cache holds the same values
+        let kv = KvCache { k: split_heads(&block(1), heads).unwrap(), v: v.clone() }.compact().unwrap();
+        same(&kv.v, &v);
+        same(&kv.k, &split_heads(&block(1), heads).unwrap());
+        // a view with gaps (a column block) gets a buffer of its own
+        let gapped = KvCache { k: block(2), v: block(2) }.compact().unwrap();
+        assert!(crate::layout::dense_order(&block(2)).is_none());
+        assert!(crate::layout::dense_order(&gapped.v).is_some());
+        same(&gapped.v, &block(2));
+    }
+
+    #[test]
     fn key_splits_fill_small_grids_and_leave_large_ones() {
         use super::key_splits;
         // Fast-WAM action self-attention on an H100: 24 heads x 1 query block, 326 keys = 6 tiles
@@ -285,7 +364,8 @@ mod tests {
         assert_eq!(key_splits(24, 3, 132), (3, 1));
         // 60 blocks: 4 splits wanted, 2 tiles each, so 3 non-empty splits
         assert_eq!(key_splits(60, 6, 132), (3, 2));
-        // a grid filling half the GPU, or a single key tile, is not split
+        // a grid filling half the GPU (Fast-WAM's video attention: 24 heads x 5 query blocks),
+        // or a single key tile, is not split
         assert_eq!(key_splits(120, 5, 132), (1, 5));
         assert_eq!(key_splits(8, 1, 132), (1, 1));
         // every split is non-empty and together they cover the keys exactly once

@@ -233,11 +233,23 @@ fn gated_add_t<T: CudaDType + DeviceRepr, V: CudaDType + DeviceRepr>(
     let (ys, yl) = y.storage_and_layout();
     let (hv, gv, yv) = (view::<T>(&hs, hl)?, view::<T>(&gs, gl)?, view::<V>(&ys, yl)?);
     let mut out = unsafe { dev.alloc::<T>(g.rows * d)? };
-    let f = dev.get_or_load_custom_func(name, ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
+    // 8 columns per thread where every row of h, the gate and y starts on 16 bytes
+    let (t_bytes, v_bytes) = (std::mem::size_of::<T>(), std::mem::size_of::<V>());
+    let v8 = d.is_multiple_of(8)
+        && (g.group_stride % 8 == 0)
+        && aligned16(hl, t_bytes)
+        && aligned16(gl, t_bytes)
+        && aligned16(yl, v_bytes);
+    let (name, cfg) = if v8 {
+        (format!("{name}_v8"), grid_rows_cols(g.rows, d / 8, 128))
+    } else {
+        (name.to_string(), grid_rows_cols(g.rows, d, 256))
+    };
+    let f = dev.get_or_load_custom_func(&name, ELEMENTWISE_MODULE, ELEMENTWISE_PTX)?;
     let (d32, rpg, ld) = (d as u32, g.rows_per_group as u32, g.group_stride as u64);
     let mut b = f.builder();
     b.arg(&hv).arg(&gv).arg(&yv).arg(&mut out).arg(&d32).arg(&rpg).arg(&ld);
-    unsafe { b.launch(grid_rows_cols(g.rows, d, 256)) }.w()?;
+    unsafe { b.launch(cfg) }.w()?;
     Ok(wrap(out, &dev, h.shape().clone()))
 }
 
@@ -575,8 +587,10 @@ pub fn spin(device: &Device, ns: u64) -> Result<()> {
 }
 
 /// RMSNorm (per head: `w` `[d]`; across heads: `w` `[H·d]`) then optional RoPE (f32 `cos`/`sin`
-/// `[N, d/2]`, `interleaved` or halves) of a contiguous projection output `x` `[B, N, H·d]`;
-/// returns the same layout. d ∈ {32, 64, 128, 256}, H ≤ 32.
+/// `[N, d/2]`, `interleaved` or halves) of a projection output `x` `[B, N, H·d]` whose rows are
+/// evenly strided with contiguous channels ([`row_stride`](crate::layout::row_stride): a
+/// contiguous tensor, or a column block of a fused q/k/v output); returns a contiguous `[B, N, H·d]`. d ∈ {32, 64, 128, 256},
+/// H ≤ 32.
 pub(crate) fn qk_norm_rope(
     x: &Tensor,
     heads: usize,
@@ -608,6 +622,9 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
     let dev = cuda_device(x)?;
     let (b, n, c) = x.dims3()?;
     let d = c / heads;
+    let Some(x_ld) = crate::layout::row_stride(x) else {
+        bail!("qk_norm_rope kernel: x {:?} with strides {:?} is not evenly strided rows", x.dims(), x.stride())
+    };
     let (xs, xl) = x.storage_and_layout();
     let (ws, wl) = w.storage_and_layout();
     let (xv, wv) = (view::<T>(&xs, xl)?, view::<W>(&ws, wl)?);
@@ -620,6 +637,7 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
     // the vectorized kernel: runs of 8 channels, 16-byte aligned rows, weights and tables
     let v8 = c <= MAX_NORM_DIM
         && aligned16(xl, std::mem::size_of::<T>())
+        && (x_ld * std::mem::size_of::<T>()).is_multiple_of(16)
         && aligned16(wl, std::mem::size_of::<W>())
         && tables.as_ref().is_none_or(|((_, cl), (_, sl))| aligned16(cl, 4) && aligned16(sl, 4));
     let name = if v8 { format!("{name}_v8") } else { name.to_string() };
@@ -630,14 +648,14 @@ fn qk_norm_rope_t<T: CudaDType + DeviceRepr, W: CudaDType + DeviceRepr>(
         Some((_, _, false)) => 1,
         Some((_, _, true)) => 2,
     };
-    let (n32, h32, d32) = (n as u32, heads as u32, d as u32);
+    let (n32, h32, d32, x_ld) = (n as u32, heads as u32, d as u32, x_ld as u64);
     let mut bld = f.builder();
     bld.arg(&xv).arg(&mut out).arg(&wv);
     match (&cv, &sv) {
         (Some(cv), Some(sv)) => bld.arg(cv).arg(sv),
         _ => bld.arg(&wv).arg(&wv),
     };
-    bld.arg(&n32).arg(&h32).arg(&d32).arg(&full).arg(&mode).arg(&eps);
+    bld.arg(&x_ld).arg(&n32).arg(&h32).arg(&d32).arg(&full).arg(&mode).arg(&eps);
     let cfg = LaunchConfig { grid_dim: ((b * n) as u32, 1, 1), block_dim: (128, 1, 1), shared_mem_bytes: 0 };
     unsafe { bld.launch(cfg) }.w()?;
     Ok(wrap(out, &dev, (b, n, c)))

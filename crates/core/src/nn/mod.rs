@@ -14,7 +14,7 @@ pub(crate) mod cuda_kernels;
 pub mod fused;
 pub mod linear;
 #[cfg(feature = "cuda")]
-pub(crate) mod lt_gemm;
+pub mod lt_gemm;
 pub mod norm;
 pub mod patch;
 pub mod rope;
@@ -22,7 +22,10 @@ pub mod timestep;
 
 pub use activation::Activation;
 pub use adaln::{gated_add, layer_norm_modulate, layer_norm_modulate_to, modulate, residual_add};
-pub use attention::{attention, joint_attention, merge_heads, norm_rope_heads, split_heads, split_heads_lazy, KvCache};
+pub use attention::{
+    attention, column_heads, joint_attention, merge_heads, norm_rope_heads, split_heads, split_heads_lazy, split_qkv,
+    KvCache,
+};
 pub use linear::{linear, linear_act};
 pub use norm::{layer_norm, LayerNorm, RmsNorm};
 pub use patch::{patchify, unpatchify, Patch};
