@@ -288,7 +288,10 @@ impl GraphStep {
         for _ in 0..warmup.max(1) {
             last = step()?;
         }
-        let outputs = last.iter().map(|t| t.zeros_like()).collect::<Result<Vec<_>>>()?;
+        // in each result's memory order: the copies into them are dense passes, which upload no
+        // layout parameters (the warm-up never ran them, so a strided copy would miss candle's
+        // parameter cache during capture)
+        let outputs = last.iter().map(crate::layout::zeros_in_order).collect::<Result<Vec<_>>>()?;
         drop(last);
         device.synchronize()?;
         let stream = dev.cuda_stream();

@@ -13,6 +13,10 @@
 //! the memory order of the tensor it mirrors (split-head K/V are transposed views), so every
 //! copy is one dense pass, never a gather into a new buffer and a second copy.
 //! A change of any shape or dtype drops every graph and captures again.
+//!
+//! Besides layer segments, a branch may replay a named pass over the same inputs whose results
+//! are not a hidden state ([`BlockGraphs::run_pass`]: Fast-WAM's prefill, which returns every
+//! layer's K/V).
 
 use std::collections::HashMap;
 use std::ops::Range;
@@ -22,7 +26,7 @@ use candle_core::{Device, Result, Tensor, TensorId};
 
 use crate::cuda::{copy_into, GraphStep};
 use crate::hidden::Hidden;
-use crate::layout::dense_order;
+use crate::layout::zeros_in_order;
 use crate::nn::KvCache;
 
 /// A value made of tensors that a graph reads: its tensors in a fixed order, and a copy of it
@@ -35,17 +39,7 @@ pub trait GraphInput: Sized {
 /// `t` in a fresh buffer of the same memory order (same strides when `t` is a permuted view
 /// of a dense buffer, contiguous otherwise).
 pub fn fresh(t: &Tensor) -> Result<Tensor> {
-    let d = match dense_order(t) {
-        Some(order) if !t.is_contiguous() => {
-            let base = Tensor::zeros(t.permute(order.clone())?.shape(), t.dtype(), t.device())?;
-            let mut inverse = vec![0; order.len()];
-            for (i, &o) in order.iter().enumerate() {
-                inverse[o] = i;
-            }
-            base.permute(inverse)?
-        }
-        _ => t.zeros_like()?,
-    };
+    let d = zeros_in_order(t)?;
     copy_into(&d, t)?;
     Ok(d)
 }
@@ -121,14 +115,23 @@ struct Graph(GraphStep);
 // reached through the mutex of its `BlockGraphs`.
 unsafe impl Send for Graph {}
 
-/// The buffers the graphs read and the graphs per layer range.
+/// What a graph of a [`BlockGraphs`] replays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Pass {
+    /// `blocks(h, start..end, step, cond)`.
+    Layers(usize, usize),
+    /// A named pass of [`BlockGraphs::run_pass`].
+    Named(&'static str),
+}
+
+/// The buffers the graphs read and the graphs per pass.
 struct Bound<S, C> {
     h: Hidden,
     step: S,
     step_ids: Vec<TensorId>,
     cond: C,
     cond_ids: Vec<TensorId>,
-    graphs: HashMap<(usize, usize), Graph>,
+    graphs: HashMap<Pass, Graph>,
 }
 
 /// CUDA graphs of one branch's layer segments (see the module docs).
@@ -153,6 +156,42 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
         cond: &C,
         blocks: impl Fn(Hidden, Range<usize>, &S, &C) -> Result<Hidden>,
     ) -> Result<Hidden> {
+        let pass = Pass::Layers(layers.start, layers.end);
+        let outputs = self.replay(h, pass, step, cond, |h, s, c| {
+            Ok(blocks(h, layers.clone(), s, c)?.tensors().into_iter().cloned().collect())
+        })?;
+        if outputs.len() != h.len() {
+            candle_core::bail!("BlockGraphs: blocks returned {} streams for {} in", outputs.len(), h.len());
+        }
+        Hidden::new(h.names().zip(outputs).map(|(s, t)| Ok((s, t.copy()?))).collect::<Result<_>>()?)
+    }
+
+    /// `pass(h, step, cond)`'s tensors from the graph named `name` (captured at its first call,
+    /// same rules as [`Self::run`]), each in a fresh buffer: a pass over the branch's inputs whose
+    /// results are not a hidden state.
+    pub fn run_pass(
+        &self,
+        name: &'static str,
+        h: &Hidden,
+        step: &S,
+        cond: &C,
+        pass: impl Fn(Hidden, &S, &C) -> Result<Vec<Tensor>>,
+    ) -> Result<Vec<Tensor>> {
+        let outputs = self.replay(h, Pass::Named(name), step, cond, pass)?;
+        outputs.iter().map(Tensor::copy).collect()
+    }
+
+    /// Binds `h`, `step` and `cond` to the graphs' buffers, replays the graph of `pass`
+    /// (capturing `body` on the bound buffers first, if new) and returns its outputs (views of
+    /// buffers the next replay rewrites).
+    fn replay(
+        &self,
+        h: &Hidden,
+        pass: Pass,
+        step: &S,
+        cond: &C,
+        body: impl Fn(Hidden, &S, &C) -> Result<Vec<Tensor>>,
+    ) -> Result<Vec<Tensor>> {
         let mut guard = self.bound.lock().map_err(|_| candle_core::Error::Msg("BlockGraphs: poisoned".into()))?;
         let (step_ids, cond_ids) = (ids(step), ids(cond));
         // the values copied last have the bound layout by construction
@@ -183,20 +222,13 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
             });
         }
         let b = guard.as_mut().expect("bound above");
-        let key = (layers.start, layers.end);
-        if !b.graphs.contains_key(&key) {
+        if !b.graphs.contains_key(&pass) {
             let (hs, ss, cs) = (&b.h, &b.step, &b.cond);
-            let graph = GraphStep::capture(&self.device, 1, || {
-                Ok(blocks(hs.clone(), layers.clone(), ss, cs)?.tensors().into_iter().cloned().collect())
-            })?;
-            b.graphs.insert(key, Graph(graph));
+            let graph = GraphStep::capture(&self.device, 1, || body(hs.clone(), ss, cs))?;
+            b.graphs.insert(pass, Graph(graph));
         }
-        let graph = &b.graphs[&key].0;
+        let graph = &b.graphs[&pass].0;
         graph.replay()?;
-        let outputs = graph.outputs();
-        if outputs.len() != h.len() {
-            candle_core::bail!("BlockGraphs: blocks returned {} streams for {} in", outputs.len(), h.len());
-        }
-        Hidden::new(h.names().zip(outputs).map(|(s, t)| Ok((s, t.copy()?))).collect::<Result<_>>()?)
+        Ok(graph.outputs().to_vec())
     }
 }
