@@ -42,7 +42,7 @@ impl Epilogue {
 }
 
 const WORKSPACE_BYTES: usize = 32 << 20;
-/// Heuristic candidates timed per shape.
+/// Heuristic candidates timed per shape (at the DiTs' shapes cuBLASLt offers 7-8).
 const CANDIDATES: usize = 16;
 const TIMED_RUNS: usize = 3;
 /// cuBLASLt's default `CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_*_BYTES`.
@@ -65,6 +65,48 @@ struct Plan {
     candidates: Vec<sys::cublasLtMatmulHeuristicResult_t>,
     chosen: usize,
     timed: bool,
+    /// GPU ms per call of the chosen candidate and of the heuristic's first, when timed.
+    chosen_ms: f32,
+    first_ms: f32,
+}
+
+/// One GEMM shape's plan as chosen ([`plans`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlanReport {
+    /// `y [M, N] = x [M, K] · Wᵀ`.
+    pub m: u64,
+    pub n: u64,
+    pub k: u64,
+    /// Whether the epilogue adds GELU-tanh after the bias.
+    pub gelu: bool,
+    /// Heuristic candidates, the rank of the chosen one among them (0 = the heuristic's first).
+    pub candidates: usize,
+    pub chosen: usize,
+    /// GPU µs per call of the chosen candidate and of the heuristic's first (0 when untimed: a
+    /// shape first met inside a capture).
+    pub chosen_us: f64,
+    pub first_us: f64,
+}
+
+/// Every GEMM shape planned so far in this process, sorted by shape.
+pub fn plans() -> Vec<PlanReport> {
+    let Ok(st) = state().lock() else { return Vec::new() };
+    let mut out: Vec<PlanReport> = st
+        .plans
+        .iter()
+        .map(|(s, p)| PlanReport {
+            m: s.m,
+            n: s.n,
+            k: s.k,
+            gelu: s.epilogue == Epilogue::GeluBias,
+            candidates: p.candidates.len(),
+            chosen: p.chosen,
+            chosen_us: f64::from(p.chosen_ms) * 1e3,
+            first_us: f64::from(p.first_ms) * 1e3,
+        })
+        .collect();
+    out.sort_by_key(|r| (r.m, r.n, r.k, r.gelu));
+    out
 }
 
 struct ThreadLt {
@@ -156,7 +198,7 @@ impl Plan {
         if candidates.is_empty() {
             bail!("cuBLASLt has no algorithm for [{m}×{k}]·[{n}×{k}]ᵀ ({:?})", shape.epilogue);
         }
-        Ok(Self { desc, a, b, c, candidates, chosen: 0, timed: false })
+        Ok(Self { desc, a, b, c, candidates, chosen: 0, timed: false, chosen_ms: 0.0, first_ms: 0.0 })
     }
 }
 
@@ -221,14 +263,16 @@ fn choose(lt: &ThreadLt, plan: &mut Plan, ops: &Operands, s: &CudaStream, shape:
         let ok = (0..TIMED_RUNS).all(|_| launch(lt, plan, i, ops, s.cu_stream(), shape).is_ok());
         stop.record(s).w()?;
         stop.synchronize().w()?;
-        let ms = start.elapsed_ms(&stop).w()?;
+        let ms = start.elapsed_ms(&stop).w()? / TIMED_RUNS as f32;
+        if ok && i == 0 {
+            plan.first_ms = ms;
+        }
         if ok && best.is_none_or(|(b, _)| ms < b) {
             best = Some((ms, i));
         }
     }
-    let Some((_, i)) = best else { bail!("cuBLASLt: every candidate failed for {shape:?}") };
-    plan.chosen = i;
-    plan.timed = true;
+    let Some((ms, i)) = best else { bail!("cuBLASLt: every candidate failed for {shape:?}") };
+    (plan.chosen, plan.chosen_ms, plan.timed) = (i, ms, true);
     Ok(())
 }
 
