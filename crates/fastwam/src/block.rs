@@ -9,8 +9,8 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
-    attention, gated_add, joint_attention, layer_norm_modulate_to, merge_heads, norm_rope_heads, residual_add,
-    split_heads_lazy, Activation, KvCache, LayerNorm, RmsNorm, RopeTable,
+    attention, column_heads, gated_add, joint_attention, layer_norm_modulate_to, merge_heads, norm_rope_heads,
+    residual_add, split_qkv, Activation, KvCache, LayerNorm, RmsNorm, RopeTable,
 };
 
 #[cfg(test)]
@@ -38,11 +38,12 @@ impl BlockDims {
 /// `self_attn` (spec §3 steps 3–5) and `cross_attn` (step 6) — the same modules: q/k/v
 /// projections D → A, full-width q/k RMSNorm, output A → D. Self-attention uses [`Self::qkv`] +
 /// [`Self::attend`]; cross-attention [`Self::context_kv`] once per replan + [`Self::forward`].
+///
+/// The three projections are held stacked, `[W_q; W_k; W_v]` `[3A, D]`: self-attention runs
+/// them as one GEMM, cross-attention its q rows on the tokens and its k/v rows on the context.
 #[derive(Clone, Debug)]
 pub struct Attention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    qkv: Linear,
     o: Linear,
     norm_q: RmsNorm,
     norm_k: RmsNorm,
@@ -54,9 +55,7 @@ impl Attention {
     pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
         let (d, a) = (dims.dim, dims.attn_dim());
         Ok(Self {
-            q: Linear::new(d, a, vb.pp("q"))?,
-            k: Linear::new(d, a, vb.pp("k"))?,
-            v: Linear::new(d, a, vb.pp("v"))?,
+            qkv: Linear::stacked(d, a, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
             o: Linear::new(a, d, vb.pp("o"))?,
             norm_q: RmsNorm::new(a, eps, vb.pp("norm_q"))?,
             norm_k: RmsNorm::new(a, eps, vb.pp("norm_k"))?,
@@ -65,13 +64,22 @@ impl Attention {
         })
     }
 
+    /// The compute dtype (of the projections' weights).
+    pub fn dtype(&self) -> candle_core::DType {
+        self.qkv.dtype()
+    }
+
+    fn attn_dim(&self) -> usize {
+        self.heads * self.head_dim
+    }
+
     /// `q̃ = RoPE(RMS(q(u)))` `[B, H, N, d]` and this expert's keys/values
-    /// `k̃ = RoPE(RMS(k(u)))`, `v = v(u)` (spec §3 step 3), in the compute dtype.
+    /// `k̃ = RoPE(RMS(k(u)))`, `v = v(u)` (spec §3 step 3), in the compute dtype; the three
+    /// projections in one GEMM. On CUDA `v` is a head view into its output.
     pub fn qkv(&self, u: &Tensor, rope: &RopeTable) -> Result<(Tensor, KvCache)> {
-        let u = &u.to_dtype(self.q.dtype())?; // cast once for the three projections
-        let q = norm_rope_heads(&self.q.forward(u)?, self.heads, &self.norm_q, Some(rope))?;
-        let k = norm_rope_heads(&self.k.forward(u)?, self.heads, &self.norm_k, Some(rope))?;
-        let v = split_heads_lazy(&self.v.forward(u)?, self.heads)?;
+        let (q, k, v) = split_qkv(&self.qkv.forward(u)?, self.heads)?;
+        let q = norm_rope_heads(&q, self.heads, &self.norm_q, Some(rope))?;
+        let k = norm_rope_heads(&k, self.heads, &self.norm_k, Some(rope))?;
         Ok((q, KvCache { k, v }))
     }
 
@@ -89,17 +97,18 @@ impl Attention {
         self.o.forward(&merge_heads(&a)?)
     }
 
-    /// `k' = RMS(k(c))`, `v' = v(c)` `[B, H, L, d]` of the embedded context `c` — constant per
-    /// replan, computed once into the condition.
+    /// `k' = RMS(k(c))`, `v' = v(c)` `[B, H, L, d]` of the embedded context `c` (one GEMM for
+    /// both) — constant per replan, computed once into the condition.
     pub fn context_kv(&self, c: &Tensor) -> Result<KvCache> {
-        let k = norm_rope_heads(&self.k.forward(c)?, self.heads, &self.norm_k, None)?;
-        let v = split_heads_lazy(&self.v.forward(c)?, self.heads)?;
-        Ok(KvCache { k, v })
+        let a = self.attn_dim();
+        let kv = self.qkv.rows(a, 2 * a)?.forward(c)?;
+        let k = norm_rope_heads(&kv.narrow(2, 0, a)?, self.heads, &self.norm_k, None)?;
+        KvCache { k, v: column_heads(&kv, 2, 1, self.heads)? }.compact()
     }
 
     /// `Linear_o'(MHA(RMS(q'(y)), k', v'))`, all-true mask.
     pub fn forward(&self, y: &Tensor, context: &KvCache) -> Result<Tensor> {
-        let q = norm_rope_heads(&self.q.forward(y)?, self.heads, &self.norm_q, None)?;
+        let q = norm_rope_heads(&self.qkv.rows(0, self.attn_dim())?.forward(y)?, self.heads, &self.norm_q, None)?;
         self.attend(&q, &context.k, &context.v, None)
     }
 }
@@ -200,7 +209,7 @@ impl Block {
 
     /// `u = LN(h) ⊙ (1 + c₁) + s₁` (spec §3 step 2), grouped `[B, G, S/G, D]`.
     fn attn_input(&self, h: &Tensor, m: &Modulation) -> Result<Tensor> {
-        layer_norm_modulate_to(h, m.shift_attn(), m.scale_attn(), self.eps, self.self_attn.q.dtype())
+        layer_norm_modulate_to(h, m.shift_attn(), m.scale_attn(), self.eps, self.self_attn.dtype())
     }
 
     /// Keys/values this block contributes to the joint attention (spec §3 step 3), without the
@@ -239,7 +248,7 @@ impl Block {
         let h = gated_add(&h, m.gate_attn(), &grouped(&y, groups)?)?; // y cast to the f32 stream inside
                                                                       // spec §3 step 6 (cross-attention, no gate)
         let flat = ungrouped(&h)?;
-        let c = self.cross_attn.forward(&self.norm3.forward_to(&flat, self.cross_attn.q.dtype())?, context)?;
+        let c = self.cross_attn.forward(&self.norm3.forward_to(&flat, self.cross_attn.dtype())?, context)?;
         let h = grouped(&residual_add(&flat, &c)?, groups)?;
         // spec §3 step 7 (FFN)
         let z = ungrouped(&layer_norm_modulate_to(&h, m.shift_ffn(), m.scale_ffn(), self.eps, self.ffn.fc0.dtype())?)?;

@@ -19,6 +19,20 @@ impl PrefillCache {
         Self { layers }
     }
 
+    /// The cache of the tensors `[k̃_0, ṽ_0, k̃_1, ṽ_1, …]` (the order of its [`GraphInput`]
+    /// tensors).
+    pub fn from_tensors(tensors: Vec<candle_core::Tensor>) -> Result<Self> {
+        if !tensors.len().is_multiple_of(2) {
+            candle_core::bail!("prefill cache from {} tensors: keys and values come in pairs", tensors.len());
+        }
+        let mut it = tensors.into_iter();
+        let mut layers = Vec::new();
+        while let (Some(k), Some(v)) = (it.next(), it.next()) {
+            layers.push(KvCache { k, v });
+        }
+        Ok(Self { layers })
+    }
+
     pub fn layers(&self) -> &[KvCache] {
         &self.layers
     }
@@ -73,5 +87,24 @@ impl GraphInput for PrefillCache {
     }
     fn deep_copy(&self) -> Result<Self> {
         Ok(Self { layers: self.layers.deep_copy()? })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Tensor;
+
+    #[test]
+    fn from_tensors_pairs_keys_and_values_by_layer() {
+        let t = |v: f32| Tensor::full(v, (1, 2, 3, 4), &Device::Cpu).unwrap();
+        let cache = PrefillCache::from_tensors(vec![t(0.0), t(1.0), t(2.0), t(3.0)]).unwrap();
+        assert_eq!(cache.num_layers(), 2);
+        assert_eq!(cache.tokens().unwrap(), 3);
+        let first = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
+        let l1 = cache.layer(1).unwrap();
+        assert_eq!((first(&l1.k), first(&l1.v)), (2.0, 3.0));
+        let e = PrefillCache::from_tensors(vec![t(0.0), t(1.0), t(2.0)]).unwrap_err().to_string();
+        assert!(e.contains("3 tensors"), "{e}");
     }
 }

@@ -26,6 +26,20 @@ impl Linear {
         Ok(Self::from_weights(weight, bias))
     }
 
+    /// The linears under `vbs` (each `weight [out, in]`, `bias [out]`) stacked into one
+    /// `[Σ out, in]` ([`wamachine_core::nn::linear::stacked`]): one GEMM for projections of the
+    /// same input (q/k/v).
+    pub fn stacked(in_dim: usize, out_dim: usize, vbs: &[VarBuilder]) -> Result<Self> {
+        let parts =
+            vbs.iter().map(|vb| Ok(Self::new(in_dim, out_dim, vb.clone())?.inner)).collect::<Result<Vec<_>>>()?;
+        Ok(Self { inner: wamachine_core::nn::linear::stacked(&parts)? })
+    }
+
+    /// Output rows `start..start + len` as a linear of their own (views, no copy).
+    pub fn rows(&self, start: usize, len: usize) -> Result<Self> {
+        Ok(Self { inner: wamachine_core::nn::linear::rows(&self.inner, start, len)? })
+    }
+
     pub fn from_weights(weight: Tensor, bias: Tensor) -> Self {
         Self { inner: candle_nn::Linear::new(weight, Some(bias)) }
     }

@@ -28,6 +28,7 @@ use wamachine_stateful::{
 };
 
 use crate::action::{ActionCondition, ActionStep};
+use crate::cache::PrefillCache;
 use crate::idm;
 use crate::model::{FastWam, StepInput as DitInput};
 use crate::postprocess::{executable_actions, MinMax};
@@ -183,6 +184,16 @@ impl FastWamPolicy {
         self.precision
     }
 
+    /// The prefill of the final video latent (spec §4.4); its blocks replayed as a CUDA graph
+    /// with the video steps' buffers when graphs are on.
+    fn prefill(&self, latent: &Tensor, cond: &VideoCondition) -> ModelResult<PrefillCache> {
+        #[cfg(feature = "cuda")]
+        if let Some(g) = &self.graphs {
+            return Ok(self.model.video().prefill_graphed(&g.video, latent, cond)?);
+        }
+        Ok(self.model.prefill(latent, cond)?)
+    }
+
     /// `ctx = [text ; proprio_encoder(state)]` of an observation.
     pub fn context(&self, observation: &Observation) -> ModelResult<Tensor> {
         let state = observation.get("state")?;
@@ -222,7 +233,7 @@ impl WamModel for FastWamPolicy {
     fn prepare_branch(&self, branch: usize, cond: &mut FastWamCondition, earlier: &[BranchSample]) -> ModelResult<()> {
         if branch == 1 {
             let video = earlier.first().ok_or("the action branch needs the final video latent")?;
-            let prefill = self.model.prefill(&video.tracks[0], &cond.video)?;
+            let prefill = self.prefill(&video.tracks[0], &cond.video)?;
             cond.action = Some(self.model.action_condition(&cond.context, prefill)?);
         }
         Ok(())

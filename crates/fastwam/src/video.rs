@@ -300,7 +300,7 @@ impl VideoDit {
         for i in layers {
             let (y, own) = self.blocks[i].forward(&x, &step.m, &cond.rope, cond.mask.as_ref(), None, &cond.cross[i])?;
             if let Some(kv) = kv.as_deref_mut() {
-                kv.push(own);
+                kv.push(own.compact()?);
             }
             x = y;
         }
@@ -331,10 +331,31 @@ impl VideoDit {
     /// the post-attention part of the last block (unused) are not evaluated.
     pub fn prefill(&self, latent: &Tensor, cond: &VideoCondition) -> Result<PrefillCache> {
         let (h, step) = self.embed(&StepInput { latent: latent.clone(), t: 0.0 }, cond)?;
+        self.prefill_blocks(h, &step, cond)
+    }
+
+    /// [`Self::prefill`] with its blocks replayed as the CUDA graph `"prefill"` of `graphs` (the
+    /// video steps' graphs: the same input buffers); the cache is in fresh buffers.
+    #[cfg(feature = "cuda")]
+    pub fn prefill_graphed(
+        &self,
+        graphs: &wamachine_core::graphs::BlockGraphs<VideoStep, VideoCondition>,
+        latent: &Tensor,
+        cond: &VideoCondition,
+    ) -> Result<PrefillCache> {
+        let (h, step) = self.embed(&StepInput { latent: latent.clone(), t: 0.0 }, cond)?;
+        let kv = graphs.run_pass("prefill", &h, &step, cond, |h, s, c| {
+            Ok(self.prefill_blocks(h, s, c)?.tensors().into_iter().cloned().collect())
+        })?;
+        PrefillCache::from_tensors(kv)
+    }
+
+    /// The blocks of [`Self::prefill`] from its embedded latent `h` and t = 0 `step`.
+    fn prefill_blocks(&self, h: Hidden, step: &VideoStep, cond: &VideoCondition) -> Result<PrefillCache> {
         let last = self.blocks.len() - 1;
         let mut layers = Vec::with_capacity(self.blocks.len());
         let h = self.run_blocks(h, 0..last, &step, cond, Some(&mut layers))?;
-        layers.push(self.blocks[last].self_kv(h.get(Stream::Video)?, &step.m, &cond.rope)?);
+        layers.push(self.blocks[last].self_kv(h.get(Stream::Video)?, &step.m, &cond.rope)?.compact()?);
         Ok(PrefillCache::new(layers))
     }
 }
