@@ -28,6 +28,13 @@ impl Linear {
         Ok(Self { inner: candle_nn::linear_no_bias(in_dim, out_dim, vb)? })
     }
 
+    /// The linears under `vbs` (each `weight [out, in]`, `bias [out]`) stacked into one
+    /// `[Σ out, in]` ([`wamachine_core::nn::linear::stacked`]): one GEMM for q/k/v.
+    pub(crate) fn stacked(in_dim: usize, out_dim: usize, vbs: &[VarBuilder]) -> Result<Self> {
+        let parts = vbs.iter().map(|vb| candle_nn::linear(in_dim, out_dim, vb.clone())).collect::<Result<Vec<_>>>()?;
+        Ok(Self { inner: wamachine_core::nn::linear::stacked(&parts)? })
+    }
+
     pub(crate) fn weight(&self) -> &Tensor {
         self.inner.weight()
     }

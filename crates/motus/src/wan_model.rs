@@ -4,8 +4,8 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
-    layer_norm_modulate, merge_heads, norm_rope_heads, patchify, split_heads_lazy, unpatchify, Activation, KvCache,
-    LayerNorm, Patch, RmsNorm, RopeTable,
+    layer_norm_modulate, merge_heads, norm_rope_heads, patchify, split_heads_lazy, split_qkv, unpatchify, Activation,
+    KvCache, LayerNorm, Patch, RmsNorm, RopeTable,
 };
 
 use crate::config::Config;
@@ -149,9 +149,8 @@ impl WanBlock {
 /// `self_attn`: the video stream's q/k/v/o in the joint attention (spec §5 steps 2 and 4).
 #[derive(Clone, Debug)]
 pub(crate) struct SelfAttention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    /// `[W_q; W_k; W_v]` `[3D, D]`: the three projections as one GEMM.
+    qkv: Linear,
     pub(crate) o: Linear,
     norm_q: RmsNorm,
     norm_k: RmsNorm,
@@ -162,9 +161,7 @@ impl SelfAttention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let (d, eps) = (cfg.video.dim, cfg.video.eps);
         Ok(Self {
-            q: Linear::new(d, d, vb.pp("q"))?,
-            k: Linear::new(d, d, vb.pp("k"))?,
-            v: Linear::new(d, d, vb.pp("v"))?,
+            qkv: Linear::stacked(d, d, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
             o: Linear::new(d, d, vb.pp("o"))?,
             norm_q: RmsNorm::new(d, eps, vb.pp("norm_q"))?,
             norm_k: RmsNorm::new(d, eps, vb.pp("norm_k"))?,
@@ -173,12 +170,12 @@ impl SelfAttention {
     }
 
     /// `Q_v = RoPE(split(RMS(W_q x + b_q)))`, `K_v` likewise, `V_v = split(W_v x + b_v)`, each
-    /// `[B, heads, L_v, d]`. The rotation runs in f32 (spec §7.1) and is cast back.
+    /// `[B, heads, L_v, d]`, the three projections in one GEMM (on CUDA `V_v` is a head view into
+    /// its output). The rotation runs in f32 (spec §7.1) and is cast back.
     pub(crate) fn qkv(&self, x: &Tensor, rope: &RopeTable) -> Result<(Tensor, Tensor, Tensor)> {
-        let x = &x.to_dtype(self.q.weight().dtype())?; // cast once for the three projections
-        let q = norm_rope_heads(&self.q.forward(x)?, self.heads, &self.norm_q, Some(rope))?;
-        let k = norm_rope_heads(&self.k.forward(x)?, self.heads, &self.norm_k, Some(rope))?;
-        let v = split_heads_lazy(&self.v.forward(x)?, self.heads)?;
+        let (q, k, v) = split_qkv(&self.qkv.forward(x)?, self.heads)?;
+        let q = norm_rope_heads(&q, self.heads, &self.norm_q, Some(rope))?;
+        let k = norm_rope_heads(&k, self.heads, &self.norm_k, Some(rope))?;
         Ok((q, k, v))
     }
 }
