@@ -67,9 +67,9 @@ fn check_dit(golden: &Golden, report: &mut Report, dit: &CosmosDit) -> Result<()
     let h0 = h.get(Stream::Joint)?.clone();
     report.check(golden, "h.0", &h0, single)?;
     let (_, trace) = dit.block_traced(0, &h0, &ctx, &cond)?;
-    report.check(golden, "dit.block0.adaln_self_attn_raw", &trace.adaln_self_attn_raw, single)?;
-    report.check(golden, "dit.block0.adaln_cross_attn_raw", &trace.adaln_cross_attn_raw, single)?;
-    report.check(golden, "dit.block0.adaln_mlp_raw", &trace.adaln_mlp_raw, single)?;
+    for (name, raw) in ["self_attn", "cross_attn", "mlp"].iter().zip(dit.adaln_raw(0, &ctx)?) {
+        report.check(golden, &format!("dit.block0.adaln_{name}_raw"), &raw, single)?;
+    }
     report.check(golden, "dit.block0.self_attn_out", &trace.self_attn_out, single)?;
     report.check(golden, "dit.block0.cross_attn_out", &trace.cross_attn_out, single)?;
     report.check(golden, "dit.block0.mlp_out", &trace.mlp_out, single)?;

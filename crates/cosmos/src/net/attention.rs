@@ -2,41 +2,72 @@
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{attention, merge_heads, norm_rope_heads, split_heads_lazy, KvCache, RopeTable};
+use wamachine_core::nn::{attention, merge_heads, norm_rope_heads, split_heads_lazy, split_qkv, KvCache, RopeTable};
 
 use super::{Linear, RmsNormF32};
 use crate::config::Config;
+
+/// The q/k/v projections (bias-free), by what they read.
+#[derive(Clone, Debug)]
+enum Projections {
+    /// Self-attention: q, k and v of the same tokens, stacked `[W_q; W_k; W_v]` `[3D, D]` into
+    /// one GEMM.
+    Stacked(Linear),
+    /// Cross-attention: q of the tokens, k and v of the context.
+    Split { q: Linear, k: Linear, v: Linear },
+}
 
 /// `Attention`: bias-free q/k/v/output projections and RMSNorm on each q and k head.
 /// Self-attention rotates q and k with the 3-D RoPE; cross-attention reads the text keys/values
 /// (no RoPE, no mask), which are constant per replan and cached by [`Attention::context_kv`].
 #[derive(Clone, Debug)]
 pub(crate) struct Attention {
-    q_proj: Linear,
+    proj: Projections,
     q_norm: RmsNormF32,
-    k_proj: Linear,
     k_norm: RmsNormF32,
-    v_proj: Linear,
     output_proj: Linear,
     heads: usize,
     scale: f64,
 }
 
 impl Attention {
-    /// Queries from the D-wide hidden state, keys/values from a `context_dim`-wide input
-    /// (D for self-attention, the text width for cross-attention).
-    pub(crate) fn new(cfg: &Config, context_dim: usize, vb: VarBuilder) -> Result<Self> {
+    /// Self-attention: queries, keys and values from the D-wide hidden state.
+    pub(crate) fn self_attention(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.model_channels;
+        let qkv = Linear::stacked(d, d, &[vb.pp("q_proj"), vb.pp("k_proj"), vb.pp("v_proj")])?;
+        Self::new(cfg, Projections::Stacked(qkv), vb)
+    }
+
+    /// Cross-attention: queries from the D-wide hidden state, keys/values from the
+    /// `context_dim`-wide text context.
+    pub(crate) fn cross_attention(cfg: &Config, context_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.model_channels;
+        let proj = Projections::Split {
+            q: Linear::new(d, d, vb.pp("q_proj"))?,
+            k: Linear::new(context_dim, d, vb.pp("k_proj"))?,
+            v: Linear::new(context_dim, d, vb.pp("v_proj"))?,
+        };
+        Self::new(cfg, proj, vb)
+    }
+
+    fn new(cfg: &Config, proj: Projections, vb: VarBuilder) -> Result<Self> {
         let (d, head_dim) = (cfg.model_channels, cfg.head_dim());
         Ok(Self {
-            q_proj: Linear::new(d, d, vb.pp("q_proj"))?,
+            proj,
             q_norm: RmsNormF32::new(head_dim, vb.pp("q_norm"))?,
-            k_proj: Linear::new(context_dim, d, vb.pp("k_proj"))?,
             k_norm: RmsNormF32::new(head_dim, vb.pp("k_norm"))?,
-            v_proj: Linear::new(context_dim, d, vb.pp("v_proj"))?,
             output_proj: Linear::new(d, d, vb.pp("output_proj"))?,
             heads: cfg.num_heads,
             scale: 1.0 / (head_dim as f64).sqrt(),
         })
+    }
+
+    /// The cross-attention's three projections (an error on a self-attention).
+    fn split(&self) -> Result<(&Linear, &Linear, &Linear)> {
+        match &self.proj {
+            Projections::Split { q, k, v } => Ok((q, k, v)),
+            Projections::Stacked(_) => candle_core::bail!("cosmos attention: a self-attention has no context"),
+        }
     }
 
     /// `[B, N, D]` → heads `[B, H, N, d]` (channel = head·d + j) of `proj(x)`, RMS-normalised.
@@ -54,25 +85,28 @@ impl Attention {
         self.output_proj.forward(&merge_heads(&attention(q, k, v, None, self.scale)?)?)
     }
 
-    /// Self-attention over all tokens `y` `[B, N, D]`: q, k = RoPE(RMS(·)).
-    pub(crate) fn self_attention(&self, y: &Tensor, rope: &RopeTable) -> Result<Tensor> {
-        let q = norm_rope_heads(&self.q_proj.forward(y)?, self.heads, &self.q_norm.0, Some(rope))?;
-        let k = norm_rope_heads(&self.k_proj.forward(y)?, self.heads, &self.k_norm.0, Some(rope))?;
-        let v = self.heads(&self.v_proj, None, y)?;
+    /// Self-attention over all tokens `y` `[B, N, D]`: q, k = RoPE(RMS(·)), the three
+    /// projections in one GEMM (on CUDA v is a head view into its output).
+    pub(crate) fn attend_self(&self, y: &Tensor, rope: &RopeTable) -> Result<Tensor> {
+        let Projections::Stacked(qkv) = &self.proj else {
+            candle_core::bail!("cosmos attention: a cross-attention attends to a context")
+        };
+        let (q, k, v) = split_qkv(&qkv.forward(y)?, self.heads)?;
+        let q = norm_rope_heads(&q, self.heads, &self.q_norm.0, Some(rope))?;
+        let k = norm_rope_heads(&k, self.heads, &self.k_norm.0, Some(rope))?;
         self.attend(&q, &k, &v)
     }
 
     /// Keys `RMS(c·Wkᵀ)` and values `c·Wvᵀ` of a context `[B, M, Dc]`, `[B, H, M, d]` each.
     pub(crate) fn context_kv(&self, context: &Tensor) -> Result<KvCache> {
-        Ok(KvCache {
-            k: self.heads(&self.k_proj, Some(&self.k_norm), context)?,
-            v: self.heads(&self.v_proj, None, context)?,
-        })
+        let (_, k, v) = self.split()?;
+        Ok(KvCache { k: self.heads(k, Some(&self.k_norm), context)?, v: self.heads(v, None, context)? })
     }
 
     /// Cross-attention of `y` `[B, N, D]` to cached context keys/values.
-    pub(crate) fn cross_attention(&self, y: &Tensor, kv: &KvCache) -> Result<Tensor> {
-        let q = self.heads(&self.q_proj, Some(&self.q_norm), y)?;
+    pub(crate) fn attend_context(&self, y: &Tensor, kv: &KvCache) -> Result<Tensor> {
+        let (q, _, _) = self.split()?;
+        let q = self.heads(q, Some(&self.q_norm), y)?;
         self.attend(&q, &kv.k, &kv.v)
     }
 }
@@ -139,8 +173,8 @@ mod tests {
             }
         }
         let vb = VarBuilder::from_tensors(tensors, DType::F32, d);
-        let sa = Attention::new(&cfg, dm, vb.pp("sa")).unwrap();
-        let ca = Attention::new(&cfg, dc, vb.pp("ca")).unwrap();
+        let sa = Attention::self_attention(&cfg, vb.pp("sa")).unwrap();
+        let ca = Attention::cross_attention(&cfg, dc, vb.pp("ca")).unwrap();
         let y: Vec<f64> = (0..n * dm).map(|i| ((i as f64) * 0.71).cos() as f32 as f64).collect();
         let mut c: Vec<f64> = (0..m * dc).map(|i| ((i as f64) * 1.3).sin() as f32 as f64).collect();
         c[(m - 1) * dc..].iter_mut().for_each(|v| *v = 0.0); // a zero padding row, attended to
@@ -160,9 +194,9 @@ mod tests {
         let angles = table.angles().to_vec2::<f32>().unwrap();
         let yt = Tensor::from_vec(y.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, n, dm), d).unwrap();
         let ct = Tensor::from_vec(c.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, m, dc), d).unwrap();
-        let got_sa = sa.self_attention(&yt, &table).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got_sa = sa.attend_self(&yt, &table).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let got_ca = ca
-            .cross_attention(&yt, &ca.context_kv(&ct).unwrap())
+            .attend_context(&yt, &ca.context_kv(&ct).unwrap())
             .unwrap()
             .flatten_all()
             .unwrap()

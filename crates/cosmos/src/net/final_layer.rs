@@ -4,10 +4,36 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::layer_norm_modulate;
 
-use super::block::{modulation_chunks, AdaLnModulation};
 use super::t_embedder::TimeEmbedding;
 use super::{Linear, EPS};
 use crate::config::Config;
+
+/// `adaln_modulation`: `Sequential(SiLU, Linear(D→r), Linear(r→2D))` (index 0 has no
+/// parameters; SiLU(e) is computed once per forward in [`TimeEmbedding::emb_silu`]). The
+/// blocks' modulations run as one table ([`super::adaln::AdaLnTable`]).
+#[derive(Clone, Debug)]
+struct AdaLnModulation {
+    down: Linear,
+    up: Linear,
+}
+
+impl AdaLnModulation {
+    fn new(cfg: &Config, chunks: usize, vb: VarBuilder) -> Result<Self> {
+        let (d, r) = (cfg.model_channels, cfg.adaln_lora_dim);
+        Ok(Self { down: Linear::new(d, r, vb.pp("1"))?, up: Linear::new(r, chunks * d, vb.pp("2"))? })
+    }
+
+    /// `U·(V·SiLU(e))` `[B, T, k·D]`, before the AdaLN-LoRA term is added.
+    fn forward(&self, emb_silu: &Tensor) -> Result<Tensor> {
+        self.up.forward(&self.down.forward(emb_silu)?)
+    }
+}
+
+/// `raw + lora` split into `k` vectors `[B, T, 1, 1, D]` (shift, scale) that broadcast over the
+/// tokens of their latent frame.
+fn modulation_chunks(raw: &Tensor, lora: &Tensor, k: usize) -> Result<Vec<Tensor>> {
+    (raw + lora)?.chunk(k, D::Minus1)?.into_iter().map(|c| c.unsqueeze(2)?.unsqueeze(2)).collect()
+}
 
 #[derive(Clone, Debug)]
 pub(crate) struct FinalLayer {

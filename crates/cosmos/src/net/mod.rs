@@ -9,6 +9,7 @@
 //! attention softmax; the output is returned as f32. The RoPE exponent buffers are rounded to
 //! bf16 when the config says so ([`RopeBuffers::Bf16`], independent of the compute dtype).
 
+mod adaln;
 mod attention;
 mod block;
 mod final_layer;
@@ -31,6 +32,8 @@ use wamachine_core::{Hidden, SplitDit, Stream};
 pub use t_embedder::TimeEmbedding;
 
 use crate::config::{Config, ConfigError, RopeBuffers};
+use adaln::AdaLnTable;
+pub use adaln::Modulations;
 use block::Block;
 pub(crate) use block::BlockTrace;
 use final_layer::FinalLayer;
@@ -49,6 +52,13 @@ pub(crate) struct Linear {
 impl Linear {
     pub(crate) fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self { weight: vb.get((out_dim, in_dim), "weight")? })
+    }
+
+    /// The linears under `vbs` (each `weight [out, in]`) stacked into one `[Σ out, in]`: one
+    /// GEMM for projections of the same input (q/k/v).
+    pub(crate) fn stacked(in_dim: usize, out_dim: usize, vbs: &[VarBuilder]) -> Result<Self> {
+        let parts = vbs.iter().map(|vb| vb.get((out_dim, in_dim), "weight")).collect::<Result<Vec<_>>>()?;
+        Ok(Self { weight: Tensor::cat(&parts, 0)? })
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -116,6 +126,7 @@ impl Condition {
 #[derive(Clone, Debug)]
 pub struct StepContext {
     time: TimeEmbedding,
+    modulations: Modulations,
 }
 
 impl StepContext {
@@ -146,7 +157,7 @@ impl GraphInput for Condition {
 impl GraphInput for StepContext {
     fn tensors(&self) -> Vec<&Tensor> {
         let t = &self.time;
-        vec![&t.sinusoid, &t.emb, &t.emb_silu, &t.adaln_lora]
+        vec![&t.sinusoid, &t.emb, &t.emb_silu, &t.adaln_lora, &self.modulations.0]
     }
     fn deep_copy(&self) -> Result<Self> {
         let t = &self.time;
@@ -156,7 +167,7 @@ impl GraphInput for StepContext {
             emb_silu: fresh(&t.emb_silu)?,
             adaln_lora: fresh(&t.adaln_lora)?,
         };
-        Ok(Self { time })
+        Ok(Self { time, modulations: Modulations(fresh(&self.modulations.0)?) })
     }
 }
 
@@ -177,6 +188,7 @@ pub struct CosmosDit {
     t_embedder: TimestepEmbedder,
     t_embedding_norm: RmsNormF32,
     blocks: Vec<Block>,
+    adaln: AdaLnTable,
     final_layer: FinalLayer,
     cfg: Config,
     dtype: DType,
@@ -192,12 +204,13 @@ impl CosmosDit {
         if !matches!(dtype, DType::F32 | DType::BF16) {
             candle_core::bail!("compute dtype {dtype:?} is not supported (F32 reference or BF16)");
         }
-        let blocks = (0..cfg.num_blocks).map(|l| Block::new(cfg, vb.pp("blocks").pp(l))).collect::<Result<_>>()?;
+        let blocks = (0..cfg.num_blocks).map(|l| Block::new(cfg, l, vb.pp("blocks").pp(l))).collect::<Result<_>>()?;
         Ok(Self {
             x_embedder: PatchEmbed::new(cfg, vb.pp("x_embedder"))?,
             t_embedder: TimestepEmbedder::new(cfg, vb.pp("t_embedder"))?,
             t_embedding_norm: RmsNormF32::new(cfg.model_channels, vb.pp("t_embedding_norm"))?,
             blocks,
+            adaln: AdaLnTable::new(cfg, vb.pp("blocks"))?,
             final_layer: FinalLayer::new(cfg, vb.pp("final_layer"))?,
             cfg: cfg.clone(),
             dtype,
@@ -313,7 +326,14 @@ impl CosmosDit {
         ctx: &StepContext,
         cond: &Condition,
     ) -> Result<(Tensor, BlockTrace)> {
-        self.blocks[l].forward_traced(h, &ctx.time, &cond.text_kv[l], &cond.rope)
+        self.blocks[l].forward_traced(h, &ctx.modulations, &cond.text_kv[l], &cond.rope)
+    }
+
+    /// Block `l`'s three modulations before the AdaLN-LoRA term, `[B, T, 3D]` each (self-attn,
+    /// cross-attn, MLP; golden `dit.block0.adaln_*_raw`).
+    pub(crate) fn adaln_raw(&self, l: usize, ctx: &StepContext) -> Result<Vec<Tensor>> {
+        let raw = self.adaln.raw(&ctx.time.emb_silu)?;
+        (0..3).map(|j| raw.get(3 * l + j)).collect()
     }
 
     /// Final layer before unpatchify, `[B, T, Hp, Wp, p²·C]` (golden `dit.final_layer.out`).
@@ -358,14 +378,15 @@ impl SplitDit for CosmosDit {
         let xin = Tensor::cat(&[&input.x.to_dtype(self.dtype)?, &cond.mask_channels], 1)?;
         let h0 = self.x_embedder.forward(&xin)?;
         let time = self.time_embedding(&input.timesteps)?;
-        Ok((Hidden::single(Stream::Joint, h0), StepContext { time }))
+        let modulations = self.adaln.forward(&time.emb_silu, &time.adaln_lora)?;
+        Ok((Hidden::single(Stream::Joint, h0), StepContext { time, modulations }))
     }
 
     fn blocks(&self, h: Hidden, layers: Range<usize>, ctx: &StepContext, cond: &Condition) -> Result<Hidden> {
         check_layer_range(&layers, self.blocks.len())?;
         let mut x = h.into_stream(Stream::Joint)?;
         for l in layers {
-            x = self.blocks[l].forward(&x, &ctx.time, &cond.text_kv[l], &cond.rope)?;
+            x = self.blocks[l].forward(&x, &ctx.modulations, &cond.text_kv[l], &cond.rope)?;
         }
         Ok(Hidden::single(Stream::Joint, x))
     }
