@@ -409,10 +409,11 @@ mod gpu {
         // attention at the model shapes (+ masks, odd sizes, a strided q)
         // (the grids of the action and "split" shapes are small: keys split over blocks; those of
         // the Cosmos shapes fill the GPU with 128-row blocks)
-        let attn_shapes: [(&str, usize, usize, usize, usize, usize, bool); 12] = [
+        let attn_shapes: [(&str, usize, usize, usize, usize, usize, bool); 13] = [
             ("cosmos self 1764", 1, 16, 1764, 1764, 128, false),
             ("cosmos cross 1764x512", 1, 16, 1764, 512, 128, false),
             ("fastwam video 294 ffc-mask", 1, 24, 294, 294, 128, true),
+            ("fastwam video cross 294x129", 1, 24, 294, 129, 128, false),
             ("fastwam action 32x326", 1, 24, 32, 326, 128, false),
             ("fastwam action cross 32x129", 1, 24, 32, 129, 128, false),
             ("split masked 40x300 d64", 1, 2, 40, 300, 64, true),
@@ -824,6 +825,21 @@ mod gpu {
                     kernels: if with_rope { vec![Kernel::RmsNorm, Kernel::Rope] } else { vec![Kernel::RmsNorm] },
                 });
             }
+            // the k block of a fused q/k/v output, read in place (rows 3·H·d apart), batch 2
+            let grid = (3, 7, 14);
+            let n = grid.0 * grid.1 * grid.2;
+            let tg = RopeTable::grid_3d(axes(128), grid, RopeFreqs::F64, RopePairing::Interleaved, dev)?;
+            let tc = RopeTable::grid_3d(axes(128), grid, RopeFreqs::F64, RopePairing::Interleaved, &Device::Cpu)?;
+            let (xg, xc) = pair(&mut rng, (2, n, 3 * 24 * 128), bf, dev)?;
+            let (wg, wc) = pair(&mut rng, 24 * 128, bf, dev)?;
+            let (ng, nc) = (nn::RmsNorm::from_weight(wg, 1e-6), nn::RmsNorm::from_weight(wc.to_dtype(bf)?, 1e-6));
+            cases.push(Case {
+                name: format!("norm_rope_heads wan fused q/k/v k block [2,{n},3x24x128]"),
+                tol: 1e-2,
+                gpu: Box::new(move || nn::norm_rope_heads(&nn::split_qkv(&xg, 24)?.1, 24, &ng, Some(&tg))),
+                cpu: Box::new(move || nn::norm_rope_heads(&nn::split_qkv(&xc, 24)?.1, 24, &nc, Some(&tc))),
+                kernels: vec![Kernel::RmsNorm, Kernel::Rope],
+            });
         }
 
         let mut rows = Vec::new();
@@ -1239,6 +1255,7 @@ mod gpu {
     /// TFLOP/s (`2·M·K·N` per call; the padded and fused rows count the useful work only).
     fn gemm(dev: &Device) -> Result<Vec<Value>> {
         use candle_core::Module;
+        use wamachine_core::nn;
         println!(
             "\n== bf16 GEMMs at the DiTs' shapes: x [M,K] times w [N,K]ᵀ (µs per call, TFLOP/s of the useful work)"
         );
@@ -1263,19 +1280,23 @@ mod gpu {
             let x2 = x.squeeze(0)?;
             let mp = m.div_ceil(128) * 128;
             let xp = rand(&[mp, k])?;
+            let bias = rand(&[n])?;
             let mut variants: Vec<(&str, f64)> = vec![
                 (
                     "linear 3-D (as the models)",
                     per_call_ms(dev, || Ok(candle_nn::Linear::new(w.clone(), None).forward(&x)?))?,
                 ),
+                ("+ bias, lt_gemm (the models' path)", per_call_ms(dev, || Ok(nn::linear(&x, &w, Some(&bias))?))?),
                 ("2-D x·wᵀ", per_call_ms(dev, || Ok(x2.matmul(&w.t()?)?))?),
                 ("swapped w·xᵀ", per_call_ms(dev, || Ok(w.matmul(&x2.t()?)?))?),
                 ("M padded to 128s", per_call_ms(dev, || Ok(xp.matmul(&w.t()?)?))?),
             ];
             if n == k {
-                let w3 = rand(&[3 * n, k])?;
+                let (w3, b3) = (rand(&[3 * n, k])?, rand(&[3 * n])?);
                 let fused = per_call_ms(dev, || Ok(x2.matmul(&w3.t()?)?))?;
                 variants.push(("q/k/v fused (N = 3·D), per projection", fused / 3.0));
+                let fused = per_call_ms(dev, || Ok(nn::linear(&x, &w3, Some(&b3))?))?;
+                variants.push(("q/k/v fused + bias, lt_gemm, per projection", fused / 3.0));
             }
             let base = variants[0].1;
             println!("  {label} (M {m}, K {k}, N {n})");
@@ -1290,6 +1311,19 @@ mod gpu {
                 row[*name] = json!({ "us": ms * 1e3, "tflops": flop / (ms * 1e-3) / 1e12 });
             }
             rows.push(row);
+        }
+        println!("\n  lt_gemm plans (cuBLASLt heuristic candidates, each timed; rank 0 = the heuristic's first)");
+        println!(
+            "    {:>5} {:>6} {:>6} {:>5} {:>10} {:>6} {:>10} {:>10}",
+            "M", "N", "K", "gelu", "candidates", "rank", "chosen µs", "first µs"
+        );
+        for p in wamachine_core::nn::lt_gemm::plans() {
+            println!(
+                "    {:>5} {:>6} {:>6} {:>5} {:>10} {:>6} {:>10.1} {:>10.1}",
+                p.m, p.n, p.k, p.gelu, p.candidates, p.chosen, p.chosen_us, p.first_us
+            );
+            rows.push(json!({ "lt_plan": { "m": p.m, "n": p.n, "k": p.k, "gelu": p.gelu, "candidates": p.candidates,
+                "chosen": p.chosen, "chosen_us": p.chosen_us, "first_us": p.first_us } }));
         }
         Ok(rows)
     }
@@ -1436,6 +1470,17 @@ mod gpu {
         let e = graph_vs_eager(m.video(), &[(&i1, &va), (&i2, &vb), (&i1, &va), (&i2, &va)])?;
         println!("  {:<40} rel {e:.3e}", "video blocks, CUDA graphs vs eager");
         out.insert("video blocks graph vs eager.rel".into(), e);
+        // the prefill's blocks as one graph vs eager, alternating latents and conditions
+        let graphs = BlockGraphs::new(dev);
+        let mut e: f64 = 0.0;
+        for (latent, cond) in [(&i1.latent, &va), (&i2.latent, &vb), (&i1.latent, &va)] {
+            let (replay, eager) = (m.video().prefill_graphed(&graphs, latent, cond)?, m.prefill(latent, cond)?);
+            for (r, x) in replay.tensors().into_iter().zip(eager.tensors()) {
+                e = e.max(rel_err(r, x)?.0);
+            }
+        }
+        println!("  {:<40} rel {e:.3e}", "prefill K/V, CUDA graph vs eager");
+        out.insert("prefill graph vs eager.rel".into(), e);
         let (aa, ab) = (
             m.action_condition(&ctx_a, m.prefill(&vn, &va)?)?,
             m.action_condition(&ctx_b, m.prefill(&(&vn * 0.7)?, &vb)?)?,
