@@ -20,6 +20,8 @@
 #                  lt_gemm): the A/B of the epilogue-fused, candidate-timed GEMMs
 #   concurrent_<m> --mode stateful, forced rates, prefix on the episode worker thread (its own
 #                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
+#   base_<m>       --mode native --replans 20 with .gpu/wamachine-base, an earlier commit's build
+#                  (benches/gpu/pack-base.sh): the same-call A/B of the changes since
 #   kprof_<m>      CUPTI kernel trace (libkernelprof.so) of --mode stateful --replans 12, forced
 #                  rates, with the DiT span marker kernels (WAMACHINE_SPAN_MARKERS=1): per-kernel
 #                  GPU time, GPU busy vs idle, kernel vs idle time inside the DiT spans (kprof.py)
@@ -50,18 +52,20 @@ declare -A EST=( [kernels]=45 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [natural_cosmos]=30 [natural_fastwam]=60 [natural_motus]=60
                  [nolt_cosmos]=25 [nolt_fastwam]=35 [nolt_motus]=35
                  [kprof_cosmos]=40 [kprof_fastwam]=50 [kprof_motus]=50
-                 [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25 )
+                 [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25
+                 [base_cosmos]=20 [base_fastwam]=30 [base_motus]=35 )
 all="kernels gemm guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
 sections="${*:-$all}"
 skipped=""
-bench() { # name, args...  (interposer preloaded; repeated without it on failure)
+bench() { # name, args...  (interposer preloaded; repeated without it on failure; $WAM: the binary)
   local name=$1; shift
-  LD_PRELOAD="$PRE" timeout 280 "$BIN/wamachine" bench --size full --device cuda --dtype bf16 "$@" \
+  local wam="${WAM:-$BIN/wamachine}"
+  LD_PRELOAD="$PRE" timeout 280 "$wam" bench --size full --device cuda --dtype bf16 "$@" \
     --json "$RES/$name.json" --gpu-json "$RES/$name-gpu.json" --plot "$RES/$name.svg" > "$RES/$name.txt" 2>&1
   local rc=$?
   if [ $rc -ne 0 ]; then
     echo "  $name failed with the interposer (rc=$rc): $(tail -3 "$RES/$name.txt")"; mv "$RES/$name.txt" "$RES/$name-preload-failed.txt"
-    timeout 280 "$BIN/wamachine" bench --size full --device cuda --dtype bf16 "$@" \
+    timeout 280 "$wam" bench --size full --device cuda --dtype bf16 "$@" \
       --json "$RES/$name.json" --gpu-json "$RES/$name-gpu.json" --plot "$RES/$name.svg" > "$RES/$name.txt" 2>&1
     rc=$?
   fi
@@ -90,6 +94,7 @@ for s in $sections; do
     # the cuBLASLt A/B: native with lt_gemm off (GEMM + fused bias kernel, as before it)
     nolt_*) m=${s#nolt_}; nolt=$(echo "${WAMACHINE_FUSED:-attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope,split_keys,flash_wide}" | tr , '\n' | grep -vx lt_gemm | paste -sd,)
       WAMACHINE_FUSED="$nolt" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
+    base_*) m=${s#base_}; WAM="$BIN/wamachine-base" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
     eager_*) m=${s#eager_}; bench "$s" --model "$m" --mode native --replans 20 --no-cuda-graphs; rc=$? ;;
     # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
     # each prefix and delay the next replan (run 2 measured that delay as O2A)
