@@ -2,6 +2,7 @@
 """Summarize a kernel trace written by libkernelprof.so (benches/gpu/kernelprof.c).
 
     python3 benches/gpu/kprof.py TRACE.csv[.gz] [--gap-ms 2] [--top 25] [--segments] [--spans]
+                                 [--span-kernels FIRST COUNT]
 
 The trace is cut into segments at GPU idle gaps longer than --gap-ms (a replan's DiT work is one
 or a few segments; host-side stepping between replans leaves the GPU idle). Printed: kernel
@@ -10,6 +11,9 @@ segments' wall span, and with --segments one line per segment. With --spans (a t
 WAMACHINE_SPAN_MARKERS=1): the DiT spans between the dit_span_begin / dit_span_end marker kernels,
 their GPU time, the kernel time inside them and the idle rest, per group of spans separated by
 more than --group-gap-ms without a span (e.g. the native and the stateful mode of one bench).
+With --span-kernels FIRST COUNT: spans FIRST..FIRST+COUNT one per line, with their busy time and
+their kernels by GPU time (calls × µs per call), to tell a video step from a prefill or an
+action step and see what each costs.
 """
 import argparse
 import collections
@@ -124,6 +128,26 @@ def span_report(rows, group_gap_ns):
               f"{100 * (total - inside) / max(total, 1):>7.1f} {total / len(grp) / 1e3:>13.1f}")
 
 
+def span_kernels(rows, first, count, top=6):
+    work = [r for r in rows if r[5] not in ("dit_span_begin", "dit_span_end")]
+    spans = dit_spans(rows)
+    print(f"\n{'span':>5} {'span ms':>8} {'busy ms':>8} {'kernels':>8}  top kernels (calls x µs)")
+    i = 0
+    for k, (s, e) in enumerate(spans[first:first + count], start=first):
+        while i < len(work) and work[i][0] < s:
+            i += 1
+        inside, j = [], i
+        while j < len(work) and work[j][0] < e:
+            inside.append(work[j])
+            j += 1
+        calls, ns = collections.Counter(), collections.Counter()
+        for a, b, *_, name in inside:
+            calls[name] += 1
+            ns[name] += b - a
+        tops = ", ".join(f"{n[:36]} {calls[n]}x{ns[n] / calls[n] / 1e3:.1f}" for n, _ in ns.most_common(top))
+        print(f"{k:>5} {(e - s) / 1e6:>8.3f} {busy(inside) / 1e6 if inside else 0:>8.3f} {len(inside):>8}  {tops}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("trace")
@@ -133,10 +157,13 @@ def main():
     ap.add_argument("--skip", type=int, default=0, help="drop the first N segments (warm-up)")
     ap.add_argument("--spans", action="store_true", help="DiT spans between the marker kernels")
     ap.add_argument("--group-gap-ms", type=float, default=200.0)
+    ap.add_argument("--span-kernels", type=int, nargs=2, metavar=("FIRST", "COUNT"))
     args = ap.parse_args()
     rows = load(args.trace)
     if args.spans:
         span_report(rows, args.group_gap_ms * 1e6)
+    if args.span_kernels:
+        span_kernels(rows, *args.span_kernels)
     segs = list(segments(rows, args.gap_ms * 1e6))[args.skip:]
     rows = [r for s in segs for r in s]
     if not rows:
