@@ -354,7 +354,7 @@ impl VideoDit {
     fn prefill_blocks(&self, h: Hidden, step: &VideoStep, cond: &VideoCondition) -> Result<PrefillCache> {
         let last = self.blocks.len() - 1;
         let mut layers = Vec::with_capacity(self.blocks.len());
-        let h = self.run_blocks(h, 0..last, &step, cond, Some(&mut layers))?;
+        let h = self.run_blocks(h, 0..last, step, cond, Some(&mut layers))?;
         layers.push(self.blocks[last].self_kv(h.get(Stream::Video)?, &step.m, &cond.rope)?.compact()?);
         Ok(PrefillCache::new(layers))
     }
