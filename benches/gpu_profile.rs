@@ -901,20 +901,21 @@ mod gpu {
 
     // ------------------------------------------------------------------ model profiles
 
+    /// A GPU step run for its time (no result).
+    type Step<'a> = Box<dyn Fn() -> Result<()> + 'a>;
+    /// A step captured as a CUDA graph: its result tensors.
+    type GraphBody<'a> = Box<dyn FnMut() -> candle_core::Result<Vec<Tensor>> + 'a>;
+
     /// Shared procedure: the native replan (fused on / all off), forwards, op breakdown, graphs.
     struct Workload<'a> {
         model: &'static str,
         /// (floor, target, official eager, official torch.compile) ms per replan (baselines.md).
         refs: (f64, f64, f64, f64),
-        replan: Box<dyn Fn() -> Result<()> + 'a>,
+        replan: Step<'a>,
         /// (label, calls per replan, one forward)
-        forwards: Vec<(&'static str, usize, Box<dyn Fn() -> Result<()> + 'a>)>,
+        forwards: Vec<(&'static str, usize, Step<'a>)>,
         /// (label, one block, the whole block stack as a graph-capturable step)
-        blocks: Vec<(
-            &'static str,
-            Box<dyn Fn() -> Result<()> + 'a>,
-            Box<dyn FnMut() -> candle_core::Result<Vec<Tensor>> + 'a>,
-        )>,
+        blocks: Vec<(&'static str, Step<'a>, GraphBody<'a>)>,
         build_s: f64,
         weights_bytes: u64,
     }
@@ -1015,8 +1016,8 @@ mod gpu {
         let mut sum_eager = 0.0;
         let mut sum_dev = 0.0;
         for (label, calls, f) in &w.forwards {
-            let (eager, _) = gpu_ms(dev, 1, 5, || f())?;
-            let (dbound, host, ops) = device_bound(dev, 400.0, || f())?;
+            let (eager, _) = gpu_ms(dev, 1, 5, f)?;
+            let (dbound, host, ops) = device_bound(dev, 400.0, f)?;
             sum_eager += eager * *calls as f64;
             sum_dev += dbound * *calls as f64;
             println!(
@@ -1035,8 +1036,8 @@ mod gpu {
         // one block (breakdown) and the whole stack as a CUDA graph
         let mut blk = serde_json::Map::new();
         for (label, one, mut stack) in w.blocks {
-            let (eager1, _) = gpu_ms(dev, 1, 5, || one())?;
-            let (dev1, host1, ops1) = device_bound(dev, 100.0, || one())?;
+            let (eager1, _) = gpu_ms(dev, 1, 5, &one)?;
+            let (dev1, host1, ops1) = device_bound(dev, 100.0, &one)?;
             println!(
                 "  {label} one block: eager {eager1:.3} ms, device-bound {dev1:.3} ms, host {host1:.3} ms; ops: {}",
                 ops_line(&ops1, dev1)

@@ -236,7 +236,7 @@ fn gated_add_t<T: CudaDType + DeviceRepr, V: CudaDType + DeviceRepr>(
     // 8 columns per thread where every row of h, the gate and y starts on 16 bytes
     let (t_bytes, v_bytes) = (std::mem::size_of::<T>(), std::mem::size_of::<V>());
     let v8 = d.is_multiple_of(8)
-        && (g.group_stride % 8 == 0)
+        && g.group_stride.is_multiple_of(8)
         && aligned16(hl, t_bytes)
         && aligned16(gl, t_bytes)
         && aligned16(yl, v_bytes);
