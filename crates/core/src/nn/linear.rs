@@ -7,7 +7,8 @@ use super::Activation;
 use crate::profile::{self, Op};
 
 /// Linears of the same input stacked into one, `[W_1; W_2; …]` `[Σ out, in]` (biases likewise,
-/// all or none): one GEMM for projections such as q/k/v.
+/// all or none): one GEMM for projections such as q/k/v. The result is a copy, for loaded
+/// weights: parts updated in place later (trainable `Var`s) are not seen through it.
 pub fn stacked(parts: &[candle_nn::Linear]) -> Result<candle_nn::Linear> {
     let weights: Vec<&Tensor> = parts.iter().map(candle_nn::Linear::weight).collect();
     let biases: Vec<&Tensor> = parts.iter().filter_map(candle_nn::Linear::bias).collect();

@@ -6,7 +6,7 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use super::Linear;
+use super::{Combined, Linear};
 use crate::config::Config;
 
 /// The sub-layers of a block, in table order.
@@ -18,7 +18,7 @@ pub(crate) struct AdaLnTable {
     /// `[V_{0,0}; V_{0,1}; …; V_{L-1,2}]` `[3L·r, D]`.
     down: Linear,
     /// `U_{l,j}ᵀ` `[3L, r, 3D]` (contiguous).
-    up_t: Tensor,
+    up_t: Combined,
     rank: usize,
 }
 
@@ -29,7 +29,7 @@ impl AdaLnTable {
         let vbs: Vec<VarBuilder> = (0..cfg.num_blocks).flat_map(|l| SUBLAYERS.map(|s| blocks.pp(l).pp(s))).collect();
         let down = Linear::stacked(d, r, &vbs.iter().map(|vb| vb.pp("1")).collect::<Vec<_>>())?;
         let ups = vbs.iter().map(|vb| vb.pp("2").get((3 * d, r), "weight")).collect::<Result<Vec<_>>>()?;
-        let up_t = Tensor::stack(&ups, 0)?.transpose(1, 2)?.contiguous()?;
+        let up_t = Combined::new(ups, |u| Tensor::stack(u, 0)?.transpose(1, 2)?.contiguous())?;
         Ok(Self { down, up_t, rank: r })
     }
 
@@ -37,9 +37,10 @@ impl AdaLnTable {
     /// (row `3l + j`: block l, sub-layer j = self-attn, cross-attn, MLP), before the LoRA term.
     pub(crate) fn raw(&self, emb_silu: &Tensor) -> Result<Tensor> {
         let (b, t, _) = emb_silu.dims3()?;
-        let n = self.up_t.dim(0)?;
+        let up_t = self.up_t.get()?;
+        let n = up_t.dim(0)?;
         let v = self.down.forward(emb_silu)?.reshape((b * t, n, self.rank))?.transpose(0, 1)?.contiguous()?;
-        v.matmul(&self.up_t)?.reshape((n, b, t, ()))
+        v.matmul(&up_t)?.reshape((n, b, t, ()))
     }
 
     /// `raw + a` (the AdaLN-LoRA term `a` `[B, T, 3D]`): every modulation of the forward.
