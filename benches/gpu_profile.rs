@@ -1318,7 +1318,7 @@ mod gpu {
             "    {:>5} {:>6} {:>6} {:>5} {:>10} {:>6} {:>10} {:>10}",
             "M", "N", "K", "gelu", "candidates", "rank", "chosen µs", "first µs"
         );
-        for p in wamachine_core::nn::lt_gemm::plans() {
+        for p in nn::lt_gemm::plans() {
             println!(
                 "    {:>5} {:>6} {:>6} {:>5} {:>10} {:>6} {:>10.1} {:>10.1}",
                 p.m, p.n, p.k, p.gelu, p.candidates, p.chosen, p.chosen_us, p.first_us

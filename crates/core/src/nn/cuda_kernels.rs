@@ -589,8 +589,8 @@ pub fn spin(device: &Device, ns: u64) -> Result<()> {
 /// RMSNorm (per head: `w` `[d]`; across heads: `w` `[H·d]`) then optional RoPE (f32 `cos`/`sin`
 /// `[N, d/2]`, `interleaved` or halves) of a projection output `x` `[B, N, H·d]` whose rows are
 /// evenly strided with contiguous channels ([`row_stride`](crate::layout::row_stride): a
-/// contiguous tensor, or a column block of a fused q/k/v output); returns a contiguous `[B, N, H·d]`. d ∈ {32, 64, 128, 256},
-/// H ≤ 32.
+/// contiguous tensor, or a column block of a fused q/k/v output); returns a contiguous
+/// `[B, N, H·d]`. d ∈ {32, 64, 128, 256}, H ≤ 32.
 pub(crate) fn qk_norm_rope(
     x: &Tensor,
     heads: usize,

@@ -92,21 +92,14 @@ mod tests {
         let fused = stacked(&parts).unwrap();
         assert_eq!(fused.weight().dims(), [18, 8]);
         let y = linear(&x, fused.weight(), fused.bias()).unwrap();
+        let max_abs_diff =
+            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         for (i, p) in parts.iter().enumerate() {
             let want = linear(&x, p.weight(), p.bias()).unwrap();
-            let got = y.i((.., .., 6 * i..6 * (i + 1))).unwrap();
-            let d = (got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = max_abs_diff(&y.i((.., .., 6 * i..6 * (i + 1))).unwrap(), &want);
             assert!(d < 1e-5, "projection {i}: max |diff| {d}");
             let r = rows(&fused, 6 * i, 6).unwrap();
-            let d = (linear(&x, r.weight(), r.bias()).unwrap() - &want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert_eq!(d, 0.0, "rows of projection {i}");
+            assert_eq!(max_abs_diff(&linear(&x, r.weight(), r.bias()).unwrap(), &want), 0.0, "rows of projection {i}");
         }
         // no biases stack to none; a mix is an error naming the count
         let bare: Vec<candle_nn::Linear> =

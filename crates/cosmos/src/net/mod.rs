@@ -43,28 +43,28 @@ use x_embedder::{patch, PatchEmbed};
 /// eps of every LayerNorm and RMSNorm (spec §3.5).
 const EPS: f64 = 1e-6;
 
-/// Tensors combined into one for a fused op (stacked projection weights): once, for loaded
-/// weights; at every use for trainable ones (candle `Var`s, which an optimizer updates in place),
-/// so the fused op sees their current values and the gradients reach each part.
+/// Tensors combined into one for a fused op (stacked projection weights).
 #[derive(Clone, Debug)]
-pub(crate) struct Combined {
-    parts: Vec<Tensor>,
-    once: Option<Tensor>,
-    combine: fn(&[Tensor]) -> Result<Tensor>,
+pub(crate) enum Combined {
+    /// Loaded weights, combined once.
+    Once(Tensor),
+    /// Trainable parts (candle `Var`s, which an optimizer updates in place), combined at every
+    /// use: the fused op sees their current values and the gradients reach each part.
+    PerUse(Vec<Tensor>, fn(&[Tensor]) -> Result<Tensor>),
 }
 
 impl Combined {
     pub(crate) fn new(parts: Vec<Tensor>, combine: fn(&[Tensor]) -> Result<Tensor>) -> Result<Self> {
         if parts.iter().any(Tensor::is_variable) {
-            return Ok(Self { parts, once: None, combine });
+            return Ok(Self::PerUse(parts, combine));
         }
-        Ok(Self { once: Some(combine(&parts)?), parts: Vec::new(), combine })
+        Ok(Self::Once(combine(&parts)?))
     }
 
     pub(crate) fn get(&self) -> Result<Tensor> {
-        match &self.once {
-            Some(t) => Ok(t.clone()),
-            None => (self.combine)(&self.parts),
+        match self {
+            Self::Once(t) => Ok(t.clone()),
+            Self::PerUse(parts, combine) => combine(parts),
         }
     }
 }
