@@ -9,7 +9,8 @@
 //! retained state unchanged; otherwise the middle runs and (p_a, R_a) is refreshed.
 //!
 //! Everything the gate needs is in [`Hidden::gram`] (`[Σ p_i⊙p_a, Σ p_i², Σ p_a²]` per stream),
-//! read to the host in one transfer together with the finiteness flag of `R_a`.
+//! read to the host in one transfer together with the finiteness flag of `R_a`;
+//! [`RrGate::decide`] turns that read into the step's [`RrDecision`].
 //!
 //! **Layer state and paths.** The layer state (p_a, R_a) belongs to one path of one branch (see
 //! [`crate::PathKind`]): it is empty when the path starts, so the path's first step is a full
@@ -22,7 +23,9 @@ use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 use wamachine_core::{Hidden, Stream};
 
+use crate::machine::{RrDecision, Verdict};
 use crate::profile::RrProfile;
+use crate::safety::NonFiniteSource;
 
 /// The gate's thresholds and bounds.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -89,6 +92,26 @@ impl RrGate {
         let passed = cos >= self.gamma_cos && fit <= self.gamma_fit;
         StreamGate { stream, cos, fit, alpha, passed }
     }
+
+    /// The decision of a step whose path holds layer state: the statistics of `p_i` against
+    /// the retained `(p_a, R_a)` in one host read ([`gate_read`]), then reuse iff every stream
+    /// passes — or as `forced` says (the statistics are computed either way). `Err` names the
+    /// non-finite value the read found.
+    pub fn decide(
+        &self,
+        probe: &Hidden,
+        retained: &LayerState,
+        forced: Option<bool>,
+    ) -> candle_core::Result<Result<RrDecision, NonFiniteSource>> {
+        let read = gate_read(probe, retained)?;
+        if let Some(source) = read.non_finite() {
+            return Ok(Err(source));
+        }
+        let streams: Vec<StreamGate> = probe.names().zip(&read.grams).map(|(s, g)| self.evaluate(s, *g)).collect();
+        let verdict = if forced.is_some() { Verdict::Forced } else { Verdict::Natural };
+        let reuse = forced.unwrap_or_else(|| streams.iter().all(|g| g.passed));
+        Ok(Ok(if reuse { RrDecision::Reuse { streams, verdict } } else { RrDecision::Recompute { streams, verdict } }))
+    }
 }
 
 /// The retained layer state of a branch path: `p_a` and `R_a` of the last full step.
@@ -115,6 +138,20 @@ impl GateRead {
     /// Σ p_i² is non-finite for some stream (this step's hidden state is corrupt).
     pub fn current_probe_finite(&self) -> bool {
         self.grams.iter().all(|g| g.aa.is_finite() && g.ab.is_finite())
+    }
+
+    /// The first non-finite value the read found: the retained p_a, the retained R_a, or this
+    /// step's p_i.
+    pub fn non_finite(&self) -> Option<NonFiniteSource> {
+        if !self.retained_probe_finite() {
+            Some(NonFiniteSource::ProbeResidual)
+        } else if !self.middle_finite {
+            Some(NonFiniteSource::MiddleResidual)
+        } else if !self.current_probe_finite() {
+            Some(NonFiniteSource::Hidden)
+        } else {
+            None
+        }
     }
 }
 
@@ -223,5 +260,27 @@ mod tests {
             middle: state.middle,
         };
         assert!(!gate_read(&p_i, &bad).unwrap().retained_probe_finite());
+    }
+
+    #[test]
+    fn decide_reuses_recomputes_or_names_the_non_finite_value() {
+        let p_a = h(&[(Stream::Video, &[1.0, 0.0]), (Stream::Action, &[2.0])]);
+        let r_a = h(&[(Stream::Video, &[0.5, 0.5]), (Stream::Action, &[-1.0])]);
+        let state = LayerState { probe: p_a, middle: r_a };
+        let close = h(&[(Stream::Video, &[1.1, 0.0]), (Stream::Action, &[2.0])]);
+        let far = h(&[(Stream::Video, &[0.0, 1.0]), (Stream::Action, &[2.0])]);
+        let decide = |p: &Hidden, forced| gate().decide(p, &state, forced).unwrap().unwrap();
+        let d = decide(&close, None);
+        assert!(matches!(d, RrDecision::Reuse { verdict: Verdict::Natural, .. }), "{d:?}");
+        assert!((d.alpha(Stream::Video).unwrap() - 1.1).abs() < 1e-6);
+        assert!(matches!(decide(&far, None), RrDecision::Recompute { verdict: Verdict::Natural, .. }));
+        // A forced verdict overrides the test; the evidence is still that of the test.
+        let d = decide(&far, Some(true));
+        assert!(matches!(&d, RrDecision::Reuse { verdict: Verdict::Forced, streams } if !streams[0].passed));
+        assert!(matches!(decide(&close, Some(false)), RrDecision::Recompute { verdict: Verdict::Forced, .. }));
+        let nan = h(&[(Stream::Video, &[f32::NAN, 0.0]), (Stream::Action, &[2.0])]);
+        assert_eq!(gate().decide(&nan, &state, Some(true)).unwrap(), Err(NonFiniteSource::Hidden));
+        let bad = LayerState { probe: state.probe.clone(), middle: nan };
+        assert_eq!(gate().decide(&close, &bad, None).unwrap(), Err(NonFiniteSource::MiddleResidual));
     }
 }
