@@ -12,7 +12,7 @@ use candle_core::Tensor;
 use wamachine_core::Hidden;
 use wamachine_solver::Solver;
 
-use crate::episode::{run_episode, EpisodeConfig, Execution, Forecast, Recording};
+use crate::episode::{Episode, EpisodeConfig, Execution, Forecast, Recording};
 use crate::error::ModelResult;
 use crate::metrics::{native_layer_evals_per_replan, predicted_layer_evals, EpisodeReport, ReplanPath};
 use crate::model::{BranchSample, ModelSpec, Observation, ScoreInput, StepInput, WamModel};
@@ -59,7 +59,7 @@ impl Harness {
             compare_native,
             max_replans: usize::MAX,
         };
-        let (_, report) = run_episode(engine, &mut rec, config).expect("episode runs");
+        let (_, report) = Episode::run(engine, &mut rec, config).expect("episode runs");
         (report, rec)
     }
 

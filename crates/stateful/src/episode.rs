@@ -1,5 +1,6 @@
-//! The closed-loop driver: an [`Episode`] takes real observations and returns action chunks;
-//! between replans it runs the anticipatory prefix of the next replan — inline
+//! The closed-loop driver: an [`Episode`] takes real observations and returns action chunks
+//! ([`Episode::run`] plays a whole episode against an [`ObservationSource`]); between replans
+//! it runs the anticipatory prefix of the next replan — inline
 //! ([`Execution::Synchronous`]) or on a worker thread that owns the engine and the model
 //! ([`Execution::Concurrent`]), while the caller executes the actions. The control thread never
 //! waits for the worker except to collect a replan's result (a prefix still running when the
@@ -224,6 +225,39 @@ impl<M: WamModel> Episode<M> {
         Ok(Self { inner, config, o2a_ms: Vec::new(), success: None })
     }
 
+    /// Runs one whole episode of `engine` against `source`: act, start the prefix, execute,
+    /// repeat until the source is done or `max_replans` is reached.
+    pub fn run<S: ObservationSource>(
+        engine: Engine<M>,
+        source: &mut S,
+        config: EpisodeConfig,
+    ) -> Result<(Engine<M>, EpisodeReport)> {
+        let forecast_from_source = config.forecast == Forecast::Source;
+        let max = config.max_replans;
+        let mut observation = source.reset(config.episode)?;
+        let mut episode = Episode::start(engine, config)?;
+        let mut replans = 0;
+        loop {
+            let actions = episode.act(&observation)?;
+            replans += 1;
+            if replans >= max {
+                break;
+            }
+            let forecast = if forecast_from_source { source.forecast(&actions) } else { None };
+            if !forecast_from_source || forecast.is_some() {
+                episode.anticipate(forecast)?;
+            }
+            match source.execute(&actions)? {
+                SourceStep::Next(next) => observation = next,
+                SourceStep::Done { success } => {
+                    episode.set_success(success);
+                    break;
+                }
+            }
+        }
+        episode.finish()
+    }
+
     pub fn config(&self) -> &EpisodeConfig {
         &self.config
     }
@@ -307,39 +341,6 @@ impl<M: WamModel> Episode<M> {
         };
         Ok((engine, report))
     }
-}
-
-/// Runs one whole episode against a source: act, start the prefix, execute, repeat until the
-/// source is done or `max_replans` is reached.
-pub fn run_episode<M: WamModel, S: ObservationSource>(
-    engine: Engine<M>,
-    source: &mut S,
-    config: EpisodeConfig,
-) -> Result<(Engine<M>, EpisodeReport)> {
-    let forecast_from_source = config.forecast == Forecast::Source;
-    let max = config.max_replans;
-    let mut observation = source.reset(config.episode)?;
-    let mut episode = Episode::start(engine, config)?;
-    let mut replans = 0;
-    loop {
-        let actions = episode.act(&observation)?;
-        replans += 1;
-        if replans >= max {
-            break;
-        }
-        let forecast = if forecast_from_source { source.forecast(&actions) } else { None };
-        if !forecast_from_source || forecast.is_some() {
-            episode.anticipate(forecast)?;
-        }
-        match source.execute(&actions)? {
-            SourceStep::Next(next) => observation = next,
-            SourceStep::Done { success } => {
-                episode.set_success(success);
-                break;
-            }
-        }
-    }
-    episode.finish()
 }
 
 /// An observation source that records every real observation it hands out and every chunk it

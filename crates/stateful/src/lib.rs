@@ -25,7 +25,7 @@
 //! let engine = Engine::new(model /* impl WamModel */, profile)?;
 //! let config = EpisodeConfig { episode: 0, seed: 195, execution: Execution::Concurrent,
 //!                              forecast: Forecast::Model, compare_native: false, max_replans: 50 };
-//! let (engine, report) = run_episode(engine, &mut env /* impl ObservationSource */, config)?;
+//! let (engine, report) = Episode::run(engine, &mut env /* impl ObservationSource */, config)?;
 //! println!("{}", ModeReport::aggregate(&[report]).to_json());
 //! ```
 //!
@@ -76,7 +76,7 @@ pub mod synthetic;
 pub mod trajectory_remap;
 
 pub use engine::{bind_profile, ActionChunk, Engine, ReplanOutput};
-pub use episode::{run_episode, Episode, EpisodeConfig, Execution, Forecast, ObservationSource, Recording, SourceStep};
+pub use episode::{Episode, EpisodeConfig, Execution, Forecast, ObservationSource, Recording, SourceStep};
 pub use error::{EngineError, ModelError, ModelResult, Result};
 pub use machine::{
     Decision, OrDecision, PathKind, Phase, PrefixOutcome, PrefixPlan, RefreshReason, ReplanMachine, ReplanStart,

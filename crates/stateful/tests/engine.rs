@@ -23,7 +23,7 @@ struct Run {
 fn run<M: WamModel>(model: M, p: Profile, horizon: usize, cfg: EpisodeConfig) -> Run {
     let engine = Engine::new(model, p).unwrap();
     let mut env = env_for(engine.model().spec(), horizon);
-    let (_engine, report) = run_episode(engine, &mut env, cfg).unwrap();
+    let (_engine, report) = Episode::run(engine, &mut env, cfg).unwrap();
     Run { report, seen: env.observations, executed: env.executed }
 }
 
@@ -157,7 +157,7 @@ fn forced_rates_hit_their_targets_and_keep_the_identity() {
     for episode in 0..6 {
         let mut env = env_for(&spec, 40);
         let cfg = EpisodeConfig { episode, ..config(Execution::Synchronous) };
-        let (e, report) = run_episode(engine, &mut env, cfg).unwrap();
+        let (e, report) = Episode::run(engine, &mut env, cfg).unwrap();
         engine = e;
         let recs = &report.records;
         assert_eq!(recs.iter().map(|r| r.layer_evals).sum::<usize>(), predicted_layer_evals(&p, &spec, recs).unwrap());
@@ -357,7 +357,7 @@ fn accepted_prefix_with_exact_forecast_equals_refresh() {
                 horizon: 10,
                 ..env.source.config().clone()
             });
-            let (_, report) = run_episode(engine, &mut env, config(Execution::Synchronous)).unwrap();
+            let (_, report) = Episode::run(engine, &mut env, config(Execution::Synchronous)).unwrap();
             (report, env.executed)
         };
         let (ra, a) = exact(make(6), profile(text, &["or.kappa_max=100", rr]));
@@ -457,7 +457,7 @@ fn dit_time_counts_foreground_and_prefix_spans() {
     let p = profile(TWO_PROFILE, &[]);
     let engine = Engine::new(TwoBranch::new(1), p).unwrap().with_clock(Box::new(SpanClock::new(1.0)));
     let mut env = env_for(engine.model().spec(), 12);
-    let (_, report) = run_episode(engine, &mut env, config(Execution::Concurrent)).unwrap();
+    let (_, report) = Episode::run(engine, &mut env, config(Execution::Concurrent)).unwrap();
     for rec in &report.records {
         let spans: usize = rec.branches.iter().map(|b| 2 * b.steps + b.prepare_calls).sum();
         assert_eq!(rec.gpu_ms, spans as f64, "replan {}", rec.replan);
@@ -510,7 +510,7 @@ fn with_fault<M: WamModel>(make: fn(u64) -> M, text: &str, fault: Fault, or_forc
     let mut engine = Engine::new(make(8), p).unwrap();
     engine.inject(fault);
     let mut env = env_for(engine.model().spec(), 6);
-    let (_, report) = run_episode(engine, &mut env, config(Execution::Concurrent)).unwrap();
+    let (_, report) = Episode::run(engine, &mut env, config(Execution::Concurrent)).unwrap();
     Run { report, seen: env.observations, executed: env.executed }
 }
 
@@ -561,7 +561,7 @@ fn nan_produced_by_the_model_itself() {
     let p = profile(TWO_PROFILE, &["rr.force=reject", "or.force=reject"]);
     let engine = Engine::new(make(8), p).unwrap();
     let mut env = env_for(engine.model().spec(), 5);
-    let (_, report) = run_episode(engine, &mut env, config(Execution::Synchronous)).unwrap();
+    let (_, report) = Episode::run(engine, &mut env, config(Execution::Synchronous)).unwrap();
     let events: Vec<&NonFiniteEvent> = report.records.iter().flat_map(|r| &r.non_finite).collect();
     assert_eq!(events.len(), 1);
     assert_eq!(events[0].source, NonFiniteSource::ModelOutput);
