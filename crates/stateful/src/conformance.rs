@@ -1,6 +1,7 @@
 //! The conformance checks every model adapter runs on its small golden config, in its own
 //! tests: a recorded closed-loop episode in the [`SyntheticEnv`], native equality when every
-//! mechanism declines, the layer-evaluation accounting identity, and the non-finite fallback.
+//! mechanism declines, the layer-evaluation accounting identity, and (feature `faults`) the
+//! non-finite fallback.
 //!
 //! They are assertions: a violation panics with the replan it happened in.
 
@@ -17,6 +18,7 @@ use crate::error::ModelResult;
 use crate::metrics::{native_layer_evals_per_replan, predicted_layer_evals, EpisodeReport, ReplanPath};
 use crate::model::{BranchSample, ModelSpec, Observation, ScoreInput, StepInput, WamModel};
 use crate::profile::Profile;
+#[cfg(feature = "faults")]
 use crate::safety::{Fault, NonFiniteSource};
 use crate::synthetic::{SyntheticConfig, SyntheticEnv};
 use crate::Engine;
@@ -34,23 +36,26 @@ pub struct Harness {
 
 impl Harness {
     /// One episode of `model` under `profile` for `horizon` replans (concurrent prefixes,
-    /// forecasts from the environment), with `faults` injected; what the environment saw and
-    /// executed is recorded.
+    /// forecasts from the environment); what the environment saw and executed is recorded.
     pub fn record<M: WamModel>(
         &self,
         model: M,
         profile: Profile,
         horizon: usize,
-        faults: &[Fault],
         compare_native: bool,
     ) -> (EpisodeReport, Recording<SyntheticEnv>) {
-        let mut env = SyntheticConfig::for_model(model.spec());
+        self.run(Engine::new(model, profile).expect("profile fits the model"), horizon, compare_native)
+    }
+
+    fn run<M: WamModel>(
+        &self,
+        engine: Engine<M>,
+        horizon: usize,
+        compare_native: bool,
+    ) -> (EpisodeReport, Recording<SyntheticEnv>) {
+        let mut env = SyntheticConfig::for_model(engine.model().spec());
         env.horizon = horizon;
         let mut rec = Recording::new(SyntheticEnv::new(env));
-        let mut engine = Engine::new(model, profile).expect("profile fits the model");
-        for f in faults {
-            engine.inject(*f);
-        }
         let config = EpisodeConfig {
             episode: self.episode,
             seed: self.seed,
@@ -73,7 +78,7 @@ impl Harness {
         native: impl Fn(&Observation, usize) -> Vec<f32>,
     ) -> EpisodeReport {
         profile.apply_overrides(EVERYTHING_REJECTS).expect("valid overrides");
-        let (report, rec) = self.record(model, profile, horizon, &[], false);
+        let (report, rec) = self.record(model, profile, horizon, false);
         assert_eq!(rec.executed.len(), horizon);
         for (t, (obs, got)) in rec.observations.iter().zip(&rec.executed).enumerate() {
             assert_eq!(got, &native(obs, t), "replan {t}");
@@ -94,7 +99,7 @@ impl Harness {
         horizon: usize,
     ) -> (EpisodeReport, f64) {
         let spec = model.spec().clone();
-        let (report, rec) = self.record(model, profile.clone(), horizon, &[], true);
+        let (report, rec) = self.record(model, profile.clone(), horizon, true);
         let recs = &report.records;
         let reported: usize = recs.iter().map(|r| r.layer_evals).sum();
         assert_eq!(Some(reported), predicted_layer_evals(&profile, &spec, recs), "{}", spec.id);
@@ -115,7 +120,7 @@ impl Harness {
     pub fn assert_reported_layers_were_run<M: WamModel>(&self, model: M, profile: Profile, horizon: usize) -> f64 {
         let counting = Counting { inner: model, layers: Arc::default() };
         let layers = counting.layers.clone();
-        let (report, _) = self.record(counting, profile, horizon, &[], false);
+        let (report, _) = self.record(counting, profile, horizon, false);
         let reported: usize = report.records.iter().map(|r| r.layer_evals).sum();
         assert_eq!(layers.load(Ordering::Relaxed), reported, "layers run vs layers reported");
         report.mode_report().layer_evals_per_replan
@@ -124,6 +129,7 @@ impl Harness {
     /// With `faults` injected: exactly the `expected` non-finite events are detected, each of
     /// those replans falls back to native (its chunk equals `native`), and every executed
     /// action is finite.
+    #[cfg(feature = "faults")]
     pub fn assert_fallbacks<M: WamModel>(
         &self,
         model: M,
@@ -133,7 +139,11 @@ impl Harness {
         expected: &[(usize, NonFiniteSource)],
         native: impl Fn(&Observation, usize) -> Vec<f32>,
     ) {
-        let (report, rec) = self.record(model, profile, horizon, faults, false);
+        let mut engine = Engine::new(model, profile).expect("profile fits the model");
+        for f in faults {
+            engine.inject(*f);
+        }
+        let (report, rec) = self.run(engine, horizon, false);
         let events: Vec<(usize, NonFiniteSource)> =
             report.records.iter().flat_map(|r| r.non_finite.iter().map(|e| (e.replan, e.source))).collect();
         assert_eq!(events, expected);

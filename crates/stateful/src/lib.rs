@@ -52,6 +52,7 @@
 //! - **Non-finite fallback** ([`safety`]): fresh noise, native step count, RR as on the first
 //!   replan, all retained state dropped, κ = 0; a second detection in the same replan is an
 //!   error and no action is returned. A prefix that hits one makes the next replan that fallback.
+//!   NaN injection for tests (`Fault`, `Engine::inject`) exists only with the feature `faults`.
 //! - **Unconsumed prefix**: its DiT time, steps and reads are added to the episode's last replan.
 //! - **κ reset**: `or.kappa_reset = "every_refresh"` (CONVENTIONS) or `"forced_only"`.
 //! - **Prefix bounds**: a branch may run anticipatory steps only if every earlier branch finishes
@@ -91,5 +92,7 @@ pub use model::{
     TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
-pub use safety::{Fault, FaultTarget, NonFiniteEvent, NonFiniteSource};
+#[cfg(feature = "faults")]
+pub use safety::{Fault, FaultTarget};
+pub use safety::{NonFiniteEvent, NonFiniteSource};
 pub use synthetic::{SyntheticConfig, SyntheticEnv};

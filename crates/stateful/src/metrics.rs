@@ -31,7 +31,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::machine::TraceEvent;
+use crate::machine::{RefreshReason, ReplanStart, TraceEvent};
 use crate::model::ModelSpec;
 use crate::profile::Profile;
 use crate::safety::NonFiniteEvent;
@@ -177,6 +177,19 @@ pub enum ReplanPath {
     Fallback,
 }
 
+impl From<ReplanStart> for ReplanPath {
+    fn from(start: ReplanStart) -> Self {
+        match start {
+            ReplanStart::First => ReplanPath::First,
+            ReplanStart::Continue => ReplanPath::AcceptedPrefix,
+            ReplanStart::Refresh(RefreshReason::Rejected) => ReplanPath::RejectedPrefix,
+            ReplanStart::Refresh(RefreshReason::KappaLimit) => ReplanPath::ForcedRefresh,
+            ReplanStart::Refresh(RefreshReason::NonFinite(_)) => ReplanPath::Fallback,
+            ReplanStart::Refresh(RefreshReason::OrDisabled | RefreshReason::NoForecast) => ReplanPath::Refresh,
+        }
+    }
+}
+
 /// Counters of one branch within one replan.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct BranchCounters {
@@ -199,6 +212,28 @@ impl BranchCounters {
     /// Layer evaluations: dense − skipped + prepare.
     pub fn layer_evals(&self) -> usize {
         self.dense_layers - self.skipped_layers + self.prepare_layers
+    }
+
+    /// Adds `other`, counter by counter.
+    pub(crate) fn add(&mut self, other: &BranchCounters) {
+        let BranchCounters {
+            steps,
+            anticipatory_steps,
+            dense_layers,
+            skipped_layers,
+            rr_attempts,
+            rr_accepts,
+            prepare_calls,
+            prepare_layers,
+        } = other;
+        self.steps += steps;
+        self.anticipatory_steps += anticipatory_steps;
+        self.dense_layers += dense_layers;
+        self.skipped_layers += skipped_layers;
+        self.rr_attempts += rr_attempts;
+        self.rr_accepts += rr_accepts;
+        self.prepare_calls += prepare_calls;
+        self.prepare_layers += prepare_layers;
     }
 }
 

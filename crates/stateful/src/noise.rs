@@ -4,12 +4,17 @@
 //! shapes, once — whether the replan starts from fresh noise or from the TR init (which uses ε
 //! only on the slots outside M) — and the anticipatory prefix of replan t uses the same draw.
 //!
-//! Forced gate verdicts draw from a counter-based hash of (seed, episode, replan, branch, stage,
-//! salt), so they do not depend on the order in which gates run.
+//! Forced gate verdicts draw from a counter-based hash of (seed, episode, replan, salt) for OR
+//! and (seed, episode, replan, branch, stage, path, salt) for RR, so they do not depend on the
+//! order in which gates run.
 
 use wamachine_solver::SeededNoise;
 
+use crate::machine::PathKind;
 use crate::profile::GateForce;
+
+const SALT_OR: u64 = 0x4f52;
+const SALT_RR: u64 = 0x5252;
 
 /// SplitMix64 finalizer.
 fn mix(mut z: u64) -> u64 {
@@ -46,6 +51,38 @@ pub fn forced_verdict(force: GateForce, keys: &[u64]) -> Option<bool> {
         GateForce::AlwaysAccept => Some(true),
         GateForce::AlwaysReject => Some(false),
         GateForce::Rate(p) => Some(uniform(keys) < p),
+    }
+}
+
+/// What keys the randomness of one episode: the base seed and the episode index.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub(crate) struct EpisodeKey {
+    pub seed: u64,
+    pub episode: u64,
+}
+
+impl EpisodeKey {
+    /// The generator of replan `replan`.
+    pub fn replan_noise(&self, replan: usize) -> SeededNoise {
+        replan_noise(self.seed, self.episode, replan)
+    }
+
+    /// The forced OR verdict of replan `replan`.
+    pub fn forced_or(&self, force: GateForce, replan: usize) -> Option<bool> {
+        forced_verdict(force, &[self.seed, self.episode, replan as u64, SALT_OR])
+    }
+
+    /// The forced RR verdict of the step of `branch` at `stage` on `path`.
+    pub fn forced_rr(
+        &self,
+        force: GateForce,
+        replan: usize,
+        branch: usize,
+        stage: usize,
+        path: PathKind,
+    ) -> Option<bool> {
+        let keys = [self.seed, self.episode, replan as u64, branch as u64, stage as u64, path as u64, SALT_RR];
+        forced_verdict(force, &keys)
     }
 }
 

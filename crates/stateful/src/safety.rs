@@ -1,6 +1,6 @@
-//! Safety against non-finite values: where they are detected ([`NonFiniteSource`]), the event
-//! that is counted and logged ([`NonFiniteEvent`]), and the fault-injection points used by the
-//! tests ([`Fault`]).
+//! Safety against non-finite values: where they are detected ([`NonFiniteSource`]) and the event
+//! that is counted and logged ([`NonFiniteEvent`]). With the feature `faults`, the tests inject
+//! NaN at the points where these values are produced (`Fault`, `Engine::inject`).
 //!
 //! Detection happens *before* a value can be reused or emitted, with reads the loop does anyway
 //! or one fused read:
@@ -93,6 +93,7 @@ impl fmt::Display for NonFiniteEvent {
 }
 
 /// Whether a fault fires in the anticipatory prefix or in the foreground of its replan.
+#[cfg(feature = "faults")]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum During {
@@ -101,6 +102,7 @@ pub enum During {
 }
 
 /// What a [`Fault`] overwrites with NaN.
+#[cfg(feature = "faults")]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FaultTarget {
@@ -122,6 +124,7 @@ pub enum FaultTarget {
 }
 
 /// A one-shot NaN injection at a point of replan `replan` (tests and robustness checks).
+#[cfg(feature = "faults")]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fault {
     pub replan: usize,
@@ -129,6 +132,7 @@ pub struct Fault {
 }
 
 /// A tensor of NaNs shaped and typed like `t`.
+#[cfg(feature = "faults")]
 pub fn nan_like(t: &Tensor) -> candle_core::Result<Tensor> {
     Tensor::full(f32::NAN, t.shape(), t.device())?.to_dtype(t.dtype())
 }
