@@ -9,6 +9,10 @@
 //!   Solver updates, gates, encoding and readout are outside the spans. A prefix that no replan
 //!   consumed (the episode ended) is added to the last replan. Mean = total / replans, first
 //!   replans included; p50/p95 by linear interpolation between order statistics.
+//! - **Host stages of a replan** (for the O2A breakdown): host time of the model calls outside
+//!   the DiT, each followed by a device synchronization so that it covers their device work —
+//!   `condition` of the real observation, every `readout`, and for the prefix that fed the
+//!   replan the model's ψ and the `condition` of the predicted observation.
 //! - **GPU time by branch**: every span is keyed by its branch and [`SpanKind`] (denoising
 //!   step or `prepare_branch`); a record's per-branch step and prepare times follow the GPU
 //!   time's accounting and sum to it. [`ModeDetails::cost_weighted`] compares a mode's GPU
@@ -255,6 +259,19 @@ pub struct ReplanRecord {
     pub gpu_ms_prepare_by_branch: Vec<f64>,
     /// Set by the episode driver.
     pub o2a_ms: Option<f64>,
+    /// Host ms of `WamModel::condition` on the real observation.
+    #[serde(default)]
+    pub encode_ms: f64,
+    /// Host ms of `WamModel::readout` (both readouts of a replan that fell back after one).
+    #[serde(default)]
+    pub readout_ms: f64,
+    /// Host ms of the model's ψ (`WamModel::forecast`) for the prefix of this replan; 0 when
+    /// the caller supplied the predicted observation.
+    #[serde(default)]
+    pub anticipatory_forecast_ms: f64,
+    /// Host ms of `WamModel::condition` on the predicted observation of this replan's prefix.
+    #[serde(default)]
+    pub anticipatory_encode_ms: f64,
     pub layer_evals: usize,
     pub branches: Vec<BranchCounters>,
     pub prefix_started: bool,
@@ -582,6 +599,10 @@ mod tests {
             gpu_ms_step_by_branch: vec![gpu],
             gpu_ms_prepare_by_branch: vec![0.0],
             o2a_ms: Some(gpu * 2.0),
+            encode_ms: 0.0,
+            readout_ms: 0.0,
+            anticipatory_forecast_ms: 0.0,
+            anticipatory_encode_ms: 0.0,
             layer_evals: 10,
             branches: vec![BranchCounters {
                 steps: 1,

@@ -28,11 +28,13 @@ mod replan;
 mod step;
 mod tally;
 
+use std::time::Instant;
+
 use candle_core::Tensor;
 
 pub use bind::bind_profile;
 
-use crate::error::{EngineError, Result};
+use crate::error::{During, EngineError, ModelResult, Result};
 use crate::machine::{Decision, ReplanMachine, TraceEvent};
 use crate::metrics::{DitClock, ReplanRecord, SpanKind, WallClock};
 use crate::model::{BranchSample, Observation, WamModel};
@@ -188,6 +190,15 @@ impl<M: WamModel> Engine<M> {
 
     fn model_err(&self, during: &str, e: crate::ModelError) -> EngineError {
         EngineError::Model { model: self.model.spec().id.clone(), during: during.to_string(), source: e }
+    }
+
+    /// A host-side model stage (encoding, readout, ψ) and its host time in ms, the device
+    /// synchronized after the call so that the time covers its device work.
+    fn timed<T>(&self, during: &str, call: impl FnOnce(&M) -> ModelResult<T>) -> Result<(T, f64)> {
+        let started = Instant::now();
+        let value = call(&self.model).map_err(|e| self.model_err(during, e))?;
+        self.model.spec().device.synchronize().during(during)?;
+        Ok((value, started.elapsed().as_secs_f64() * 1e3))
     }
 
     /// Opens a DiT span (not for the untimed native reference).

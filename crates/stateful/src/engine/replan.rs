@@ -33,7 +33,8 @@ impl<M: WamModel> Engine<M> {
         }
         let t = self.machine.replan();
         let mut tally = self.take_next();
-        let mut cond = self.model.condition(observation).map_err(|e| self.model_err("condition", e))?;
+        let (mut cond, encode_ms) = self.timed("condition", |m| m.condition(observation))?;
+        tally.encode_ms = encode_ms;
         let (start, or_score) = self.observe(observation, t, &mut tally)?;
         let Completed { path, runs, samples, actions } = self.run_with_fallback(start, &mut cond, t, &mut tally)?;
 
@@ -149,7 +150,8 @@ impl<M: WamModel> Engine<M> {
         tally: &mut Tally,
     ) -> Step<(Vec<BranchSample>, ActionChunk)> {
         let samples = runs.iter().map(BranchRun::sample).collect::<Step<Vec<_>>>()?;
-        let tensor = self.model.readout(&samples, cond).map_err(|e| self.model_err("readout", e))?;
+        let (tensor, readout_ms) = self.timed("readout", |m| m.readout(&samples, cond))?;
+        tally.readout_ms += readout_ms;
         #[cfg(feature = "faults")]
         let tensor = self.corrupt_action(ctx, tensor)?;
         let values = tensor
@@ -205,8 +207,9 @@ impl<M: WamModel> Engine<M> {
             self.drain_trace();
             return Ok(());
         };
-        let cond = self.model.condition(&predicted).map_err(|e| self.model_err("condition (predicted)", e))?;
+        let (cond, encode_ms) = self.timed("condition (predicted)", |m| m.condition(&predicted))?;
         let mut tally = std::mem::take(&mut self.next);
+        tally.anticipatory_encode_ms += encode_ms;
         tally.prefix_started = true;
         let _ = self.clock.take();
         let outcome = self.run_prefix(predicted, cond, Ctx::anticipatory(self.machine.replan()), &mut tally);
@@ -229,12 +232,15 @@ impl<M: WamModel> Engine<M> {
         result
     }
 
-    /// ψ of the last replan.
-    fn model_forecast(&self) -> Result<Option<Observation>> {
+    /// ψ of the last replan, its host time counted in the next replan's record.
+    fn model_forecast(&mut self) -> Result<Option<Observation>> {
         let Some(last) = &self.last else {
             return Ok(None);
         };
-        self.model.forecast(&last.samples, &last.cond, &last.observation).map_err(|e| self.model_err("forecast", e))
+        let (predicted, forecast_ms) =
+            self.timed("forecast", |m| m.forecast(&last.samples, &last.cond, &last.observation))?;
+        self.next.anticipatory_forecast_ms += forecast_ms;
+        Ok(predicted)
     }
 
     /// The native replan of `observation` with the noise of replan `replan`: every stage from

@@ -12,6 +12,14 @@ pub(super) struct Tally {
     pub host_reads: usize,
     /// DiT time of the prefix (and of a failed prefix's work).
     pub gpu_anticipatory: SpanTimes,
+    /// Host time of the real observation's `condition`.
+    pub encode_ms: f64,
+    /// Host time of every `readout` of the replan.
+    pub readout_ms: f64,
+    /// Host time of the model's ψ for the prefix.
+    pub anticipatory_forecast_ms: f64,
+    /// Host time of the predicted observation's `condition`.
+    pub anticipatory_encode_ms: f64,
     pub non_finite: Vec<NonFiniteEvent>,
     pub prefix_started: bool,
 }
@@ -65,6 +73,10 @@ impl Tally {
             gpu_ms_step_by_branch: times.step_ms,
             gpu_ms_prepare_by_branch: times.prepare_ms,
             o2a_ms: None,
+            encode_ms: self.encode_ms,
+            readout_ms: self.readout_ms,
+            anticipatory_forecast_ms: self.anticipatory_forecast_ms,
+            anticipatory_encode_ms: self.anticipatory_encode_ms,
             layer_evals: self.branches.iter().map(|b| b.layer_evals()).sum(),
             branches: self.branches,
             prefix_started: self.prefix_started,
@@ -85,6 +97,8 @@ impl Tally {
         last.gpu_ms_anticipatory += unconsumed.total_ms;
         add_by_branch(&mut last.gpu_ms_step_by_branch, &unconsumed.step_ms);
         add_by_branch(&mut last.gpu_ms_prepare_by_branch, &unconsumed.prepare_ms);
+        last.anticipatory_forecast_ms += self.anticipatory_forecast_ms;
+        last.anticipatory_encode_ms += self.anticipatory_encode_ms;
         last.host_reads += self.host_reads;
         for (c, p) in last.branches.iter_mut().zip(&self.branches) {
             c.add(p);
