@@ -501,6 +501,99 @@ fn wall_clock_split_sums_to_the_replan() {
     }
 }
 
+/// The host stages of a replan are timed into its record: the real observation's `condition`
+/// and the readout, and for the prefix that fed it the model's ψ and the predicted
+/// observation's `condition`; none of it is DiT time.
+#[test]
+fn host_stages_are_timed_outside_the_dit_time() {
+    const PAUSE: std::time::Duration = std::time::Duration::from_millis(3);
+    struct Paused(Joint);
+    impl WamModel for Paused {
+        type Condition = <Joint as WamModel>::Condition;
+        type StepCtx = <Joint as WamModel>::StepCtx;
+        fn spec(&self) -> &ModelSpec {
+            self.0.spec()
+        }
+        fn condition(&self, o: &Observation) -> ModelResult<Self::Condition> {
+            std::thread::sleep(PAUSE);
+            self.0.condition(o)
+        }
+        fn solver(&self, b: usize, k: usize, c: &Self::Condition) -> ModelResult<Box<dyn wamachine_solver::Solver>> {
+            self.0.solver(b, k, c)
+        }
+        fn embed(
+            &self,
+            b: usize,
+            i: &StepInput,
+            c: &Self::Condition,
+        ) -> ModelResult<(wamachine_core::Hidden, Self::StepCtx)> {
+            self.0.embed(b, i, c)
+        }
+        fn blocks(
+            &self,
+            b: usize,
+            h: wamachine_core::Hidden,
+            l: std::ops::Range<usize>,
+            x: &Self::StepCtx,
+            c: &Self::Condition,
+        ) -> ModelResult<wamachine_core::Hidden> {
+            self.0.blocks(b, h, l, x, c)
+        }
+        fn output(
+            &self,
+            b: usize,
+            h: wamachine_core::Hidden,
+            x: &Self::StepCtx,
+            i: &StepInput,
+            c: &Self::Condition,
+        ) -> ModelResult<Vec<candle_core::Tensor>> {
+            self.0.output(b, h, x, i, c)
+        }
+        fn readout(&self, s: &[BranchSample], c: &Self::Condition) -> ModelResult<candle_core::Tensor> {
+            std::thread::sleep(PAUSE);
+            self.0.readout(s, c)
+        }
+        fn forecast(
+            &self,
+            _: &[BranchSample],
+            _: &Self::Condition,
+            current: &Observation,
+        ) -> ModelResult<Option<Observation>> {
+            std::thread::sleep(PAUSE);
+            Ok(Some(current.clone()))
+        }
+    }
+    let ms = PAUSE.as_secs_f64() * 1e3;
+    for execution in [Execution::Synchronous, Execution::Concurrent] {
+        let engine = Engine::new(Paused(Joint::new(2)), profile(JOINT_PROFILE, &[]))
+            .unwrap()
+            .with_clock(Box::new(SpanClock::new(1.0)));
+        // 7 replans: the last one (κ = 2) still starts a prefix, which no replan consumes.
+        let mut env = env_for(engine.model().spec(), 7);
+        let cfg = EpisodeConfig { forecast: Forecast::Model, ..config(execution) };
+        let (_, report) = Episode::run(engine, &mut env, cfg).unwrap();
+        let recs = &report.records;
+        assert!(recs.iter().any(|r| r.prefix_started) && recs.last().unwrap().unconsumed_prefix);
+        for rec in recs {
+            assert!(rec.encode_ms >= ms && rec.readout_ms >= ms, "{rec:?}");
+            // The prefix's stages belong to the replan it fed (the last record: also the
+            // unconsumed prefix).
+            let prefixes = usize::from(rec.prefix_started) + usize::from(rec.unconsumed_prefix);
+            for stage in [rec.anticipatory_forecast_ms, rec.anticipatory_encode_ms] {
+                assert!(stage >= prefixes as f64 * ms && (prefixes > 0 || stage == 0.0), "{rec:?}");
+            }
+            let spans: usize = rec.branches.iter().map(|b| 2 * b.steps + b.prepare_calls).sum();
+            assert_eq!(rec.gpu_ms, spans as f64, "replan {}", rec.replan);
+        }
+    }
+    // A forecast from the caller spends no ψ time.
+    let engine = Engine::new(Paused(Joint::new(2)), profile(JOINT_PROFILE, &[])).unwrap();
+    let mut env = env_for(engine.model().spec(), 6);
+    let (_, report) = Episode::run(engine, &mut env, config(Execution::Synchronous)).unwrap();
+    assert!(report.records.iter().all(|r| r.anticipatory_forecast_ms == 0.0));
+    assert!(report.records.iter().any(|r| r.anticipatory_encode_ms >= ms));
+}
+
 // ------------------------------------------------------------------ NaN safety
 
 /// Runs the Joint model (RR forced to reject so a fresh-noise fallback equals native exactly)
