@@ -472,8 +472,8 @@ impl ModeDetails {
 }
 
 /// GPU time against the executed layer evaluations weighted by what a layer of each branch
-/// costs, a native run of the same bench being the cost reference: the issue's "GPU time per
-/// replan tracks the executed layer-evaluation count" checked per branch.
+/// costs, a native run of the same bench being the cost reference: whether GPU time per replan
+/// tracks the executed layer evaluations, branch by branch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CostWeighted {
     /// Σ over branches of (native step ms per step layer evaluation × this mode's step layer
@@ -777,7 +777,7 @@ mod tests {
         let m = ep.mode_report();
         let split: f64 = d.branch_step_ms_per_replan.iter().chain(&d.branch_prepare_ms_per_replan).sum();
         assert_eq!(split, m.gpu_ms_per_replan);
-        // Records of before the split (no per-branch times) count as 0.
+        // Records without per-branch times (their serde defaults) count as 0.
         let mut old = ep.records[0].clone();
         old.gpu_ms_step_by_branch.clear();
         old.gpu_ms_prepare_by_branch.clear();
@@ -785,7 +785,7 @@ mod tests {
         assert_eq!((d.branch_step_ms_per_replan, d.branch_prepare_ms_per_replan), (vec![0.0, 0.0], vec![0.0, 0.0]));
     }
 
-    /// The numbers of the Fast-WAM cost-weighted check (RESULTS run 10): video layer 0.282 ms,
+    /// Numbers of a Fast-WAM cost-weighted check on the GPU: video layer 0.282 ms,
     /// action layer 0.117 ms, prefill 8.6 ms; stateful 101.5 video and 82.2 action step layers.
     #[test]
     fn cost_weighted_expectation() {

@@ -130,7 +130,8 @@ impl<M: WamModel> Engine<M> {
     }
 
     /// The RR decision of the step: `Establish` on the path's first step, else
-    /// [`crate::RrGate::decide`] under the profile's forced verdict (one host read).
+    /// [`crate::residual_rescale::RrGate::decide`] under the profile's forced verdict (one host
+    /// read).
     fn rr_gate(&self, run: &BranchRun, p: &Hidden, ctx: Ctx, tally: &mut Tally) -> Step<RrDecision> {
         let Some(state) = &run.layer else {
             return Ok(RrDecision::Establish);
