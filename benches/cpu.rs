@@ -1,5 +1,5 @@
-//! CPU regression benches (criterion) on the embedded tiny models (`wamachine::cli::zoo`,
-//! seeded random weights, f32): per model
+//! CPU regression benches (criterion) on the embedded tiny models (`wamachine::policy::build`,
+//! seeded random weights, f32), their adapters driven directly: per model
 //! - `dit_forward/<id>`: one full DiT call of the first branch (embed, all blocks, output head),
 //! - `rr_skipped_step/<id>`: one Residual-Rescaling step that reuses the middle: head + probe,
 //!   the gate read and α, `h_e = h_s + α·R_a`, tail, output head,
@@ -12,8 +12,10 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
-use wamachine::cli::zoo::{build, BuildOptions, ModelId, Size};
 use wamachine::core::Hidden;
+use wamachine::policy::build::{self, BuildOptions, Size};
+use wamachine::policy::synthetic::INSTRUCTION;
+use wamachine::policy::Policy;
 use wamachine::solver::{Solver, SolverState};
 use wamachine::stateful::observation_rebind::consistency;
 use wamachine::stateful::residual_rescale::{gate_read, reuse, LayerState, RrGate};
@@ -105,20 +107,13 @@ fn bench_model<M: WamModel>(c: &mut Criterion, id: &str, policy: M, profile: &Pr
 }
 
 fn benches(c: &mut Criterion) {
-    for id in ModelId::ALL {
-        let opts = BuildOptions {
-            model: id,
-            size: Size::Tiny,
-            device: candle_core::Device::Cpu,
-            dtype: candle_core::DType::F32,
-            checkpoint: None,
-            config: None,
-            seed: 195,
-            cuda_graphs: false,
-        };
-        let model = build(&opts).unwrap();
-        wamachine::with_model!(model, b => bench_model(c, id.as_str(), b.policy, &b.profile));
-    }
+    let opts = BuildOptions::cpu(Size::Tiny, 195);
+    let mut b = build::cosmos(&opts).unwrap().policy;
+    bench_model(c, "cosmos", b.adapter_for(INSTRUCTION).unwrap(), b.profile());
+    let mut b = build::fastwam(&opts).unwrap().policy;
+    bench_model(c, "fastwam", b.adapter_for(INSTRUCTION).unwrap(), b.profile());
+    let mut b = build::motus(&opts).unwrap().policy;
+    bench_model(c, "motus", b.adapter_for(INSTRUCTION).unwrap(), b.profile());
 }
 
 criterion_group! {

@@ -13,7 +13,7 @@ fn eval_reports_success_and_the_bench_shape_per_mode() {
     assert!(r.ok(), "{}", r.output());
     let out = &r.stdout;
     assert!(out.contains("native   success") && out.contains("stateful success"), "{out}");
-    assert!(out.contains("baseline open-loop(tiny-cosmos)") && out.contains("baseline random"), "{out}");
+    assert!(out.contains("baseline open-loop(cosmos)") && out.contains("baseline random"), "{out}");
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     for key in ["model", "size", "device", "dtype", "card", "modes"] {
         assert!(v.get(key).is_some(), "key {key} missing: {v}");

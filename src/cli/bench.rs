@@ -1,5 +1,6 @@
-//! `wamachine bench`: N replans of one model in the synthetic closed loop, per mode; the
-//! profile §6 metrics (mean headline, p50, p95), the CONVENTIONS JSON and the SVG plot.
+//! `wamachine bench`: N replans of one model per mode on synthetic camera frames through the
+//! road (preprocess, encoders, DiT, readout); the profile §6 metrics (mean headline, p50, p95),
+//! the CONVENTIONS JSON and the SVG plot.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -9,11 +10,12 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use wamachine_core::nn::fused;
+use wamachine_policy::build::{self, BuildOptions, Size, Weights};
 use wamachine_stateful::Mode;
 
 use super::report;
-use super::run::{run_modes_gpu, ExecutionArg, RunOptions};
-use super::zoo::{build, BuildOptions, DtypeArg, ModelId, Size, Weights};
+use super::run::{run_modes, ExecutionArg, RunOptions};
+use super::{DtypeArg, ModelArg, SizeArg};
 
 /// Which modes to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -52,11 +54,12 @@ impl ModeArg {
 pub struct BenchArgs {
     /// Architecture.
     #[arg(long, value_enum)]
-    pub model: ModelId,
-    /// `tiny`: the embedded small config; `full`: the released architecture (without
-    /// --checkpoint: seeded random weights, for timing only).
+    pub model: ModelArg,
+    /// `small` / `tiny`: embedded configs of the golden widths (4 / 8 layers); `full`: the
+    /// released architecture (without --checkpoint: seeded random weights, for timing only).
+    /// The encoders (VAE, text, VLM) are built at the same size.
     #[arg(long, value_enum, default_value = "tiny")]
-    pub size: Size,
+    pub size: SizeArg,
     /// Modes to run (native is the baseline of every comparison and always runs first).
     #[arg(long, value_enum, default_value = "stateful")]
     pub mode: ModeArg,
@@ -76,8 +79,8 @@ pub struct BenchArgs {
     /// (loaded strictly, official key names).
     #[arg(long, value_name = "PATH|HF-ID")]
     pub checkpoint: Option<String>,
-    /// Architecture config instead of the size's: a golden-style `config.json` or a model file
-    /// with a `[model]` table (the profile is fitted to its depth).
+    /// DiT config instead of the size's: a golden-style `config.json` or a model file with a
+    /// `[model]` table (the profile is fitted to its depth; the encoders follow --size).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Profile override `key=value` (repeatable), e.g. `--set or.force=rate:0.838
@@ -125,9 +128,9 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
     }
+    let id = args.model.id();
     let opts = BuildOptions {
-        model: args.model,
-        size: args.size,
+        size: args.size.size(),
         device: device.clone(),
         dtype: args.dtype.dtype(),
         checkpoint: args.checkpoint.clone(),
@@ -135,19 +138,15 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         seed: args.seed,
         cuda_graphs: !args.no_cuda_graphs,
     };
-    let mut model = build(&opts)?;
+    let mut built = build::any(id, &opts).with_context(|| format!("building {id}"))?;
+    let mut profile = built.policy.profile().clone();
     for set in &args.sets {
-        model.profile_mut().apply_override(set).with_context(|| format!("profile override `{set}`"))?;
+        profile.apply_override(set).with_context(|| format!("profile override `{set}`"))?;
     }
-    let size_label = if args.config.is_some() { "custom" } else { args.size.as_str() };
-    println!(
-        "wamachine bench: {} ({}), size {size_label}: {}, {}",
-        args.model.title(),
-        args.model,
-        model.label(),
-        model.weights()
-    );
-    if matches!(model.weights(), Weights::Random { .. }) && args.size == Size::Full {
+    built.policy.set_profile(profile)?;
+    let size_label = if args.config.is_some() { "custom" } else { opts.size.as_str() };
+    println!("wamachine bench: {} ({id}), size {size_label}: {}, {}", id.title(), built.label, built.weights);
+    if matches!(built.weights, Weights::Random { .. }) && opts.size == Size::Full {
         println!("  full-size architecture with seeded random weights: for timing only, the actions mean nothing");
     }
     println!(
@@ -161,7 +160,11 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         let on: Vec<&str> = fused::enabled().iter().map(|k| k.name()).collect();
         println!("  fused kernels on (WAMACHINE_FUSED): [{}]", on.join(", "));
     }
-    for note in model.notes() {
+    println!(
+        "  observations: synthetic camera frames and states ({}), through the whole road",
+        cameras_line(&*built.policy)
+    );
+    for note in &built.notes {
         println!("  {note}");
     }
     if !args.sets.is_empty() {
@@ -193,7 +196,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let per_mode = args.replans as u64 * args.episodes;
     let mut done_modes = 0u64;
     let mut last = None;
-    let (runs, gpu): (Vec<_>, Vec<_>) = run_modes_gpu(model, &modes, &run_opts, &mut |mode, r| {
+    let (runs, gpu): (Vec<_>, Vec<_>) = run_modes(&mut *built.policy, &modes, &run_opts, &mut |mode, r| {
         if last != Some(mode) {
             if last.is_some() {
                 done_modes += 1;
@@ -226,12 +229,12 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     }
     print!("{}", report::gpu_lines(&runs, &gpu));
     if let Some(path) = &args.gpu_json {
-        let json = report::gpu_json(args.model.as_str(), &device, &runs, &gpu);
+        let json = report::gpu_json(id.as_str(), &device, &runs, &gpu);
         let text = serde_json::to_string_pretty(&json).expect("plain JSON");
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
         println!("  GPU JSON: {}", path.display());
     }
-    let json = report::bench_json(args.model.as_str(), size_label, &device, args.dtype.as_str(), &runs);
+    let json = report::bench_json(id.as_str(), size_label, &device, args.dtype.as_str(), &runs);
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&json).expect("plain JSON");
         if path.as_os_str() == "-" {
@@ -244,7 +247,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     if let Some(path) = &args.plot {
         let title = format!(
             "{} ({size_label}, {}, {}) — per-replan DiT time and O2A latency",
-            args.model,
+            id,
             wamachine_core::device::name(&device),
             args.dtype.as_str()
         );
@@ -252,6 +255,13 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         println!("  plot: {}", path.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The cameras (H×W) and state length a policy reads.
+pub fn cameras_line(policy: &dyn wamachine_policy::Policy) -> String {
+    let inputs = policy.inputs();
+    let cams: Vec<String> = inputs.cameras.iter().map(|c| format!("{} {}×{}", c.name, c.size.0, c.size.1)).collect();
+    format!("{}; state {}", cams.join(", "), inputs.state_dim)
 }
 
 /// A progress bar on stderr when it is a terminal (hidden otherwise).

@@ -3,15 +3,15 @@
 //!
 //! On a GPU the clock also counts the CUDA driver calls made inside its spans (host↔device
 //! copies, synchronizations, kernel launches) when the driver-call interposer
-//! `benches/gpu/copycount.c` is preloaded: the "no host↔device copies inside the denoising loop"
-//! check of issue 9.
+//! `benches/gpu/copycount.c` is preloaded: the check that the denoising loop makes no
+//! host↔device copies.
 
 #[cfg(feature = "cuda")]
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
 use candle_core::Device;
-use wamachine_stateful::{Engine, WamModel};
+use wamachine_policy::ClockFactory;
 #[cfg(any(feature = "cuda", test))]
 use wamachine_stateful::{SpanKind, SpanTimes};
 
@@ -86,10 +86,10 @@ impl SpanCopies {
     }
 }
 
-/// Gives the engine the clock of `device`; on a GPU also the counter of the driver calls
-/// inside the clock's spans.
+/// The DiT clock of `device` for every engine of a policy (`None`: the host clock); on a GPU
+/// also the counter of the driver calls inside the clocks' spans.
 #[cfg(feature = "cuda")]
-pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine<M>, Option<SpanCopies>)> {
+pub fn device_clock(device: &Device) -> Result<(Option<ClockFactory>, Option<SpanCopies>)> {
     use wamachine_core::cuda::{copy_counts, CopyCounts, EventClock};
 
     /// `wamachine_core::cuda::EventClock` as the engine's `DitClock`, counting driver calls
@@ -138,26 +138,30 @@ pub fn attach<M: WamModel>(engine: Engine<M>, device: &Device) -> Result<(Engine
         }
     }
 
-    if device.is_cuda() {
-        let copies = SpanCopies::default();
-        let markers = (std::env::var("WAMACHINE_SPAN_MARKERS").as_deref() == Ok("1")).then(|| (device.clone(), false));
-        let clock = CudaClock {
-            events: EventClock::new(device)?,
-            keys: SpanKeys::default(),
-            copies: copies.clone(),
-            open: None,
-            markers,
-        };
-        Ok((engine.with_clock(Box::new(clock)), Some(copies)))
-    } else {
-        Ok((engine, None))
+    if !device.is_cuda() {
+        return Ok((None, None));
     }
+    let copies = SpanCopies::default();
+    let markers = (std::env::var("WAMACHINE_SPAN_MARKERS").as_deref() == Ok("1")).then(|| (device.clone(), false));
+    let (device, shared) = (device.clone(), copies.clone());
+    let factory: ClockFactory = Box::new(move || {
+        let events = EventClock::new(&device)?;
+        let clock = CudaClock {
+            events,
+            keys: SpanKeys::default(),
+            copies: shared.clone(),
+            open: None,
+            markers: markers.clone(),
+        };
+        Ok(Box::new(clock) as Box<dyn wamachine_stateful::DitClock>)
+    });
+    Ok((Some(factory), Some(copies)))
 }
 
 /// Gives the engine the clock of `device` (a CPU-only build: the default wall clock).
 #[cfg(not(feature = "cuda"))]
-pub fn attach<M: WamModel>(engine: Engine<M>, _device: &Device) -> Result<(Engine<M>, Option<SpanCopies>)> {
-    Ok((engine, None))
+pub fn device_clock(_device: &Device) -> Result<(Option<ClockFactory>, Option<SpanCopies>)> {
+    Ok((None, None))
 }
 
 /// What the clock measures, for the output.

@@ -1,22 +1,23 @@
 //! `wamachine demo`: the main job on shipped defaults, no download — a short closed-loop
-//! episode, native then stateful, with a progress bar and the result table. Cosmos runs the
-//! tiny trained model (`models/tiny`) on the moving-target reacher (crates/sim); Fast-WAM and
-//! Motus run seeded random weights in the synthetic environment.
+//! episode, native then stateful, with a progress bar and the result table, every model on the
+//! road (raw frames + state + instruction → actions). Cosmos runs the tiny trained model
+//! (`models/tiny`) on the moving-target reacher's rendered frames (crates/sim); Fast-WAM and
+//! Motus run tiny models with seeded random weights on synthetic camera frames.
 
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
+use wamachine_policy::build::{self, BuildOptions, ModelId, Size};
 use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions};
 use wamachine_sim::tiny::TinyModel;
 use wamachine_sim::{EpisodeSpec, Split};
 use wamachine_stateful::{Mode, Profile};
 
-use super::bench::progress_bar;
+use super::bench::{cameras_line, progress_bar};
 use super::report;
 use super::run::{run_modes, ExecutionArg, ModeRun, RunOptions};
-use super::zoo::{self, AnyModel, BuildOptions, ModelId, Size};
 
 /// Which model(s) the demo runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -56,9 +57,8 @@ pub struct DemoArgs {
 }
 
 /// The embedded default of an architecture: seeded random weights at the tiny size.
-fn default_model(id: ModelId, device: &candle_core::Device, seed: u64) -> Result<AnyModel> {
-    let opts = BuildOptions {
-        model: id,
+fn default_options(device: &candle_core::Device, seed: u64) -> BuildOptions {
+    BuildOptions {
         size: Size::Tiny,
         device: device.clone(),
         dtype: candle_core::DType::F32,
@@ -66,8 +66,7 @@ fn default_model(id: ModelId, device: &candle_core::Device, seed: u64) -> Result
         config: None,
         seed,
         cuda_graphs: true,
-    };
-    zoo::build(&opts)
+    }
 }
 
 /// A model's demo result: header, notes, the runs of every mode.
@@ -104,7 +103,7 @@ fn trained_cosmos(
     let mut runs = Vec::new();
     let mut lines = Vec::new();
     for &mode in &opts.modes {
-        let r = evaluate_mode(&model, &profile, mode, &opts, device, |_| ())
+        let r = evaluate_mode(&model, &profile, mode, &opts, |_| ())
             .with_context(|| format!("the tiny trained model, mode {}", mode.key()))?;
         tick(mode, r.report.replans);
         let outcome = match r.outcomes.first() {
@@ -123,8 +122,12 @@ fn trained_cosmos(
         EpisodeSpec::of(Split::Heldout, episode).goal
     );
     let mut notes = vec![
-        "weights trained on expert demonstrations (models/tiny/README.md); latents = patchified pixels (DCT codes)"
+        "weights trained on expert demonstrations (models/tiny/README.md); latents = block-DCT codes of the frames"
             .to_string(),
+        format!(
+            "observations: the reacher's rendered frames (primary, wrist {0}×{0}) and proprio",
+            file.task.image_size
+        ),
     ];
     notes.extend(lines);
     Ok(Some((header, notes, runs)))
@@ -140,8 +143,8 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
     let modes = [Mode::Native, Mode::Stateful];
     println!("wamachine demo: up to {} replans of a closed-loop episode per model, native then stateful", args.replans);
     println!(
-        "  cosmos: the tiny trained model (models/tiny) on the moving-target reacher; fastwam, motus: embedded tiny \
-         models with seeded random weights in the synthetic environment (no download)"
+        "  cosmos: the tiny trained model (models/tiny) on the moving-target reacher's rendered frames; fastwam, \
+         motus: embedded tiny models with seeded random weights on synthetic camera frames (no download)"
     );
     println!(
         "  device {} ({}); DiT time = {}",
@@ -173,12 +176,13 @@ pub fn run(args: DemoArgs) -> Result<ExitCode> {
         let (header, notes, runs) = match trained {
             Some(t) => t,
             None => {
-                let model =
-                    default_model(id, &device, args.seed).with_context(|| format!("building the {id} demo model"))?;
-                let header = format!("{} ({id}, tiny: {})", id.title(), model.label());
-                let mut notes = model.notes().to_vec();
-                notes.insert(0, "seeded random weights, synthetic closed loop".to_string());
-                (header, notes, run_modes(model, &modes, &opts, &mut tick)?)
+                let mut built = build::any(id, &default_options(&device, args.seed))
+                    .with_context(|| format!("building the {id} demo model"))?;
+                let header = format!("{} ({id}, tiny: {})", id.title(), built.label);
+                let mut notes = built.notes.clone();
+                notes.insert(0, format!("seeded random weights; synthetic frames: {}", cameras_line(&*built.policy)));
+                let runs = run_modes(&mut *built.policy, &modes, &opts, &mut tick)?;
+                (header, notes, runs.into_iter().map(|(run, _)| run).collect())
             }
         };
         done += (modes.len() * args.replans) as u64;

@@ -1,11 +1,13 @@
 //! `wamachine eval`: closed-loop episodes of the tiny *trained* Cosmos-architecture model
-//! (`models/tiny/`, crates/sim) on the moving-target reacher, through the stateful runtime's
-//! episode driver, per mode (native, stateful, ablations) on the same episode seeds and noise:
-//! success rate, the profile §6 metrics and the stateful-vs-native action RMSE.
+//! (`models/tiny/`, crates/sim) on the moving-target reacher, on the road (the task's rendered
+//! frames and proprio → the policy → actions), per mode (native, stateful, ablations) on the
+//! same episode seeds and noise: success rate, the profile §6 metrics and the
+//! stateful-vs-native action RMSE.
 //!
 //! The JSON is the bench report shape (CONVENTIONS "Names") with `success_rate` in every mode,
 //! plus `split`, `first_episode`, `episodes` and `seed` beside it; `--baselines` adds the
-//! model's open-loop replay and the random policy on the same seeds under `baselines`.
+//! model's open-loop replay (native, fed the frozen-world belief after the first observation)
+//! and the random controller on the same seeds under `baselines`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -14,8 +16,8 @@ use anyhow::{anyhow, Context, Result};
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
 use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult};
-use wamachine_sim::tiny::{TinyModel, TinyPolicy};
-use wamachine_sim::{EpisodeSpec, OpenLoop, RandomPolicy, Split};
+use wamachine_sim::tiny::TinyModel;
+use wamachine_sim::{EpisodeSpec, OpenLoop, PolicyController, RandomController, Split};
 use wamachine_stateful::{Mode, Profile};
 
 use super::bench::{progress_bar, ModeArg};
@@ -71,8 +73,8 @@ pub struct EvalArgs {
     /// Profile override `key=value` (repeatable), e.g. `--set rr.gamma_cos=0.99`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Also run the model's open-loop replay (its first chunks, never looking again) and the
-    /// random policy on the same episodes.
+    /// Also run the model's open-loop replay (native; after the first observation it sees only
+    /// its frozen-world belief) and the random controller on the same episodes.
     #[arg(long)]
     pub baselines: bool,
     /// `cpu`, `cuda` or `cuda:N` (CUDA needs a `--features cuda` build).
@@ -159,7 +161,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     for (k, &mode) in modes.iter().enumerate() {
         let mut done = 0u64;
         bar.set_message(mode.key().to_string());
-        let r = evaluate_mode(&model, &profile, mode, &opts, &device, |_| {
+        let r = evaluate_mode(&model, &profile, mode, &opts, |_| {
             done += 1;
             bar.set_position(k as u64 * args.episodes + done);
         })
@@ -198,20 +200,20 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     let mut baselines = Map::new();
     if args.baselines {
         let specs = EpisodeSpec::range(opts.split, opts.first, opts.episodes);
-        let (policy, _) = TinyPolicy::load(&dir, &device).map_err(|e| anyhow!("{e}"))?;
-        let open = wamachine_sim::evaluate(&file.task, &specs, &mut OpenLoop::new(policy))?;
-        let random = wamachine_sim::evaluate(&file.task, &specs, &mut RandomPolicy::default())?;
+        let mut native = model.policy(profile.clone().with_mode(Mode::Native), args.seed)?;
+        let open = wamachine_sim::evaluate(&file.task, &specs, &mut OpenLoop::new(PolicyController::new(&mut native)))?;
+        let random = wamachine_sim::evaluate(&file.task, &specs, &mut RandomController::default())?;
         for e in [&open, &random] {
             println!(
                 "  baseline {:<26} success {:>6} ({}/{})",
-                e.policy,
+                e.controller,
                 pct(Some(e.success_rate)),
                 e.successes,
                 e.episodes
             );
             baselines.insert(
-                if e.policy.starts_with("open") { "open_loop" } else { "random" }.into(),
-                json!({ "policy": e.policy, "success_rate": e.success_rate, "episodes": e.episodes }),
+                if e.controller.starts_with("open") { "open_loop" } else { "random" }.into(),
+                json!({ "policy": e.controller, "success_rate": e.success_rate, "episodes": e.episodes }),
             );
         }
     }

@@ -1,4 +1,6 @@
-//! The `wamachine` command line: `demo`, `bench`, `inspect`, `verify`.
+//! The `wamachine` command line: `demo`, `bench`, `eval`, `inspect`, `verify`. Every command
+//! that runs a model in a loop drives it through the road of `wamachine-policy` (raw
+//! observation → policy → engine → split DiT → solver → readout → actions).
 
 pub mod bench;
 pub mod clock;
@@ -9,10 +11,11 @@ pub mod plot;
 pub mod report;
 pub mod run;
 mod verify;
-pub mod zoo;
 
+use candle_core::DType;
 use clap::{Parser, Subcommand, ValueEnum};
 use std::process::ExitCode;
+use wamachine_policy::build::{ModelId, Size};
 
 /// wamachine — training-free stateful inference runtime for World Action Models
 /// (Cosmos Policy, Fast-WAM-IDM, Motus): Trajectory Remapping, Observation Rebinding and
@@ -33,12 +36,15 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run a short closed-loop episode native and stateful on embedded tiny models and print
+    /// Run a short closed-loop episode native and stateful on embedded models and print
     /// replans, DiT time per replan, O2A latency, speedups, r_RR, layer-skip, r_OR, coverage
-    /// and the action RMSE against native.
+    /// and the action RMSE against native. Cosmos: the tiny trained model on the reacher's
+    /// rendered frames; Fast-WAM and Motus: tiny models with seeded random weights on synthetic
+    /// camera frames.
     #[command(after_help = "Example: wamachine demo --model cosmos --replans 24")]
     Demo(demo::DemoArgs),
-    /// Time N replans of one model per mode (native, stateful, ablations) and report the
+    /// Time N replans of one model per mode (native, stateful, ablations) on synthetic camera
+    /// frames through the whole road (preprocess, encoders, DiT, readout) and report the
     /// profile §6 metrics (mean, p50, p95) as a table, the CONVENTIONS JSON and an SVG plot.
     #[command(after_help = "Examples:\n  \
         wamachine bench --model cosmos --size tiny --mode ablation --replans 30 --json out.json --plot out.svg\n  \
@@ -49,8 +55,8 @@ pub enum Command {
         success_rate}}} (undefined ratios are null; success_rate is null: the synthetic loop has no task).")]
     Bench(bench::BenchArgs),
     /// Closed-loop episodes of the tiny trained Cosmos-architecture model (models/tiny) on the
-    /// moving-target reacher through the stateful runtime, per mode: success rate, the profile
-    /// §6 metrics and the action RMSE against native.
+    /// moving-target reacher's rendered frames through the road, per mode: success rate, the
+    /// profile §6 metrics and the action RMSE against native.
     #[command(after_help = "Examples:\n  \
         wamachine eval --episodes 200 --mode stateful --json eval.json\n  \
         wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n\
@@ -64,6 +70,71 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Check a model against golden vectors of the official code (one row per golden tensor).
     Verify(verify::VerifyArgs),
+}
+
+/// `--model`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ModelArg {
+    /// Cosmos Policy (Cosmos-Predict2-2B fine-tuned for LIBERO).
+    Cosmos,
+    /// Fast-WAM-IDM (Wan2.2-TI2V-5B video DiT + 1B action DiT).
+    Fastwam,
+    /// Motus (video / action / understanding experts, RoboTwin 2.0).
+    Motus,
+}
+
+impl ModelArg {
+    pub fn id(&self) -> ModelId {
+        match self {
+            ModelArg::Cosmos => ModelId::Cosmos,
+            ModelArg::Fastwam => ModelId::Fastwam,
+            ModelArg::Motus => ModelId::Motus,
+        }
+    }
+}
+
+/// `--size`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SizeArg {
+    /// The golden configs' widths and depth (4 layers): seconds on a CPU.
+    Small,
+    /// The golden widths at 8 layers (the embedded default).
+    Tiny,
+    /// The released architecture (billions of parameters: a GPU and bf16 for timing).
+    Full,
+}
+
+impl SizeArg {
+    pub fn size(&self) -> Size {
+        match self {
+            SizeArg::Small => Size::Small,
+            SizeArg::Tiny => Size::Tiny,
+            SizeArg::Full => Size::Full,
+        }
+    }
+}
+
+/// `--dtype`: weight / compute dtype.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    Bf16,
+}
+
+impl DtypeArg {
+    pub fn dtype(&self) -> DType {
+        match self {
+            DtypeArg::F32 => DType::F32,
+            DtypeArg::Bf16 => DType::BF16,
+        }
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            DtypeArg::F32 => "f32",
+            DtypeArg::Bf16 => "bf16",
+        }
+    }
 }
 
 /// What `verify` can check: the three WAMs and their encoders.

@@ -340,6 +340,10 @@ mod tests {
             gpu_ms_step_by_branch: step_ms.to_vec(),
             gpu_ms_prepare_by_branch: prepare_ms.to_vec(),
             o2a_ms: None,
+            encode_ms: 0.0,
+            readout_ms: 0.0,
+            anticipatory_forecast_ms: 0.0,
+            anticipatory_encode_ms: 0.0,
             layer_evals: dense[0] + dense[1] + 30,
             branches: (0..2)
                 .map(|b| BranchCounters {

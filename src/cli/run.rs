@@ -1,16 +1,17 @@
-//! Runs a built model in several evaluation modes on the same synthetic closed-loop episodes
-//! (same seeds, same per-(episode, replan) noise), one engine reused across modes.
+//! Runs a built policy in several evaluation modes on the same synthetic closed-loop episodes
+//! of the road (a [`SyntheticScene`] of camera frames and states, same seeds, same
+//! per-(episode, replan) noise), one policy reused across modes.
 
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use candle_core::Device;
 use clap::ValueEnum;
-use wamachine_stateful::{
-    ActionChunk, Engine, EpisodeConfig, EpisodeReport, Execution, Forecast, Mode, ModeDetails, ModeReport, Observation,
-    ObservationSource, Profile, SourceStep, SyntheticConfig, SyntheticEnv, WamModel,
+use wamachine_policy::{
+    run_episode, ActionChunk, EnvStep, Environment, EpisodeStart, Execution, Policy, PolicyOutput, RawObservation,
+    SyntheticScene,
 };
-
-use super::zoo::AnyModel;
+use wamachine_stateful::{EpisodeReport, Mode, ModeDetails, ModeReport};
 
 /// Where the anticipatory prefix runs (see `wamachine_stateful::Execution`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -23,13 +24,22 @@ pub enum ExecutionArg {
     Concurrent,
 }
 
+impl ExecutionArg {
+    pub fn execution(&self) -> Execution {
+        match self {
+            ExecutionArg::Sync => Execution::Synchronous,
+            ExecutionArg::Concurrent => Execution::Concurrent,
+        }
+    }
+}
+
 /// How to run.
 #[derive(Clone, Debug)]
 pub struct RunOptions {
     /// Replans per episode.
     pub replans: usize,
     pub episodes: u64,
-    /// Base seed of the per-(episode, replan) noise and of the synthetic environment.
+    /// Seed of the synthetic scenes.
     pub seed: u64,
     pub execution: ExecutionArg,
     /// Simulated action execution time per chunk.
@@ -57,20 +67,20 @@ impl ModeRun {
     }
 }
 
-/// A synthetic source that takes `exec` to execute each chunk (the robot moving).
-struct Paced<S> {
-    inner: S,
+/// An environment that takes `exec` to execute each chunk (the robot moving).
+struct Paced<E> {
+    inner: E,
     exec: Duration,
 }
 
-impl<S: ObservationSource> ObservationSource for Paced<S> {
-    fn reset(&mut self, episode: u64) -> wamachine_stateful::Result<Observation> {
+impl<E: Environment> Environment for Paced<E> {
+    fn reset(&mut self, episode: u64) -> wamachine_policy::Result<EpisodeStart> {
         self.inner.reset(episode)
     }
-    fn forecast(&mut self, actions: &ActionChunk) -> Option<Observation> {
+    fn forecast(&mut self, actions: &ActionChunk) -> Option<RawObservation> {
         self.inner.forecast(actions)
     }
-    fn execute(&mut self, actions: &ActionChunk) -> wamachine_stateful::Result<SourceStep> {
+    fn execute(&mut self, actions: &ActionChunk) -> wamachine_policy::Result<EnvStep> {
         if !self.exec.is_zero() {
             std::thread::sleep(self.exec);
         }
@@ -78,80 +88,59 @@ impl<S: ObservationSource> ObservationSource for Paced<S> {
     }
 }
 
-/// Runs `modes` in order on a built model; `tick(mode, replan)` is called after every replan.
+/// Runs `modes` in order on `policy` with its device's clock, each mode with its GPU facts on
+/// a CUDA device (peak memory, driver-call counts: see `gpu::Tracker`; `None` on the CPU);
+/// `tick(mode, replan)` is called after every replan.
 pub fn run_modes(
-    model: AnyModel,
-    modes: &[Mode],
-    opts: &RunOptions,
-    tick: &mut dyn FnMut(Mode, usize),
-) -> Result<Vec<ModeRun>> {
-    Ok(run_modes_gpu(model, modes, opts, tick)?.into_iter().map(|(run, _)| run).collect())
-}
-
-/// [`run_modes`], each mode with its GPU facts on a CUDA device (peak memory, driver-call
-/// counts: see `gpu::Tracker`; `None` on the CPU).
-pub fn run_modes_gpu(
-    model: AnyModel,
+    policy: &mut dyn Policy,
     modes: &[Mode],
     opts: &RunOptions,
     tick: &mut dyn FnMut(Mode, usize),
 ) -> Result<Vec<(ModeRun, Option<serde_json::Value>)>> {
-    let id = model.id();
-    crate::with_model!(model, b => run_generic(b.policy, &b.profile, modes, opts, tick))
-        .with_context(|| format!("running {id}"))
+    let id = policy.id().to_string();
+    run(policy, modes, opts, tick).with_context(|| format!("running {id}"))
 }
 
-fn run_generic<M: WamModel>(
-    policy: M,
-    profile: &Profile,
+fn run(
+    policy: &mut dyn Policy,
     modes: &[Mode],
     opts: &RunOptions,
     tick: &mut dyn FnMut(Mode, usize),
 ) -> Result<Vec<(ModeRun, Option<serde_json::Value>)>> {
-    let device = policy.spec().device.clone();
-    let mut env = SyntheticConfig::for_model(policy.spec());
-    env.seed = opts.seed;
-    env.horizon = opts.replans + 1;
-    let engine = Engine::new(policy, profile.clone().with_mode(Mode::Native)).context("binding the profile")?;
-    let (mut engine, span_copies) = super::clock::attach(engine, &device)?;
+    let device: Device = policy.spec().device.clone();
+    let profile = policy.profile().clone();
+    let (clock, span_copies) = super::clock::device_clock(&device)?;
+    if let Some(clock) = clock {
+        policy.set_clock(clock);
+    }
     let mut tracker = gpu::Tracker::new(&device, span_copies)?;
+    let inputs = policy.inputs().clone();
+    let scene = |horizon| SyntheticScene::new(&inputs, opts.seed, horizon);
     if opts.warmup > 0 {
-        let cfg = EpisodeConfig {
-            episode: u64::MAX,
-            seed: opts.seed,
-            execution: Execution::Synchronous,
-            forecast: Forecast::Source,
-            compare_native: false,
-            max_replans: opts.warmup,
-        };
-        let mut source = SyntheticEnv::new(env.clone());
-        engine = episode(engine, &mut source, cfg, &mut |_| {}).context("warm-up")?.0;
+        let mut env = scene(opts.warmup + 1);
+        policy.set_profile(profile.clone().with_mode(Mode::Native))?;
+        policy.set_execution(Execution::Synchronous);
+        policy.set_compare_native(false);
+        run_episode(policy, &mut env, u64::MAX, opts.warmup, &mut |_| {}).context("warm-up")?;
     }
     let mut runs = Vec::new();
     for &mode in modes {
-        engine.set_profile(profile.clone().with_mode(mode)).with_context(|| format!("mode {}", mode.key()))?;
+        policy.set_profile(profile.clone().with_mode(mode)).with_context(|| format!("mode {}", mode.key()))?;
+        policy.set_execution(opts.execution.execution());
+        policy.set_compare_native(opts.compare_native && mode != Mode::Native);
         tracker.start()?;
         let started = Instant::now();
         let mut reports = Vec::new();
+        let mut env =
+            Paced { inner: scene(opts.replans + 1), exec: Duration::from_secs_f64(opts.exec_ms.max(0.0) / 1e3) };
         for e in 0..opts.episodes {
-            let cfg = EpisodeConfig {
-                episode: e,
-                seed: opts.seed,
-                execution: match opts.execution {
-                    ExecutionArg::Sync => Execution::Synchronous,
-                    ExecutionArg::Concurrent => Execution::Concurrent,
-                },
-                forecast: Forecast::Source,
-                compare_native: opts.compare_native && mode != Mode::Native,
-                max_replans: opts.replans,
+            let mut replan = 0;
+            let mut each = |_: &PolicyOutput| {
+                replan += 1;
+                tick(mode, replan);
             };
-            let mut source = Paced {
-                inner: SyntheticEnv::new(env.clone()),
-                exec: Duration::from_secs_f64(opts.exec_ms.max(0.0) / 1e3),
-            };
-            let (back, report) = episode(engine, &mut source, cfg, &mut |r| tick(mode, r))
+            let report = run_episode(policy, &mut env, e, opts.replans, &mut each)
                 .with_context(|| format!("mode {}, episode {e}", mode.key()))?;
-            engine = back;
             reports.push(report);
         }
         let seconds = started.elapsed().as_secs_f64();
@@ -160,43 +149,12 @@ fn run_generic<M: WamModel>(
         let gpu = tracker.finish(replans, host_reads, opts.compare_native && mode != Mode::Native)?;
         runs.push((ModeRun { mode, episodes: reports, seconds }, gpu));
     }
+    policy.set_profile(profile)?;
     Ok(runs)
 }
 
-/// `wamachine_stateful::run_episode` with a callback after every replan.
-fn episode<M: WamModel, S: ObservationSource>(
-    engine: Engine<M>,
-    source: &mut S,
-    config: EpisodeConfig,
-    tick: &mut dyn FnMut(usize),
-) -> Result<(Engine<M>, EpisodeReport)> {
-    let max = config.max_replans;
-    let mut observation = source.reset(config.episode)?;
-    let mut episode = wamachine_stateful::Episode::start(engine, config)?;
-    let mut replans = 0;
-    loop {
-        let actions = episode.act(&observation)?;
-        replans += 1;
-        tick(replans);
-        if replans >= max {
-            break;
-        }
-        if let Some(forecast) = source.forecast(&actions) {
-            episode.anticipate(Some(forecast))?;
-        }
-        match source.execute(&actions)? {
-            SourceStep::Next(next) => observation = next,
-            SourceStep::Done { success } => {
-                episode.set_success(success);
-                break;
-            }
-        }
-    }
-    Ok(episode.finish()?)
-}
-
-/// GPU bookkeeping of a run: candle's small-upload cache on while the modes run (phase-A finding
-/// 1: without it every strided/broadcast op's dims upload waits for the stream to drain; set
+/// GPU bookkeeping of a run: candle's small-upload cache on while the modes run (without it
+/// every strided or broadcast op's dims upload waits for the stream to drain; set
 /// `WAMACHINE_PARAM_CACHE=0` to measure without), the memory pool kept across synchronizations,
 /// and per mode the pool's peak and the driver calls (inside the DiT spans, and in all).
 mod gpu {

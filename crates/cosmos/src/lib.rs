@@ -21,7 +21,6 @@ pub mod denoiser;
 pub mod libero;
 pub mod net;
 pub mod sampler;
-pub mod stateful;
 pub mod verify;
 
 pub use config::{Config, ConfigError, RopeBuffers, RopeSplit, SamplerConfig};

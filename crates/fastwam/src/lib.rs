@@ -25,7 +25,6 @@ pub mod mask;
 pub mod model;
 pub mod postprocess;
 pub mod rope;
-pub mod stateful;
 pub mod verify;
 pub mod video;
 

@@ -66,6 +66,11 @@ impl FastWam {
         &self.cfg
     }
 
+    /// The device of the weights.
+    pub fn device(&self) -> &Device {
+        self.action_rope.angles().device()
+    }
+
     /// The video expert (the video branch of the layer-split contract).
     pub fn video(&self) -> &VideoDit {
         &self.video

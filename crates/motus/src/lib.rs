@@ -40,7 +40,6 @@ pub mod load;
 pub mod model;
 mod nn;
 pub mod sampler;
-pub mod stateful;
 pub mod und_expert;
 pub mod verify;
 pub mod vlm;

@@ -3,7 +3,7 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
@@ -93,6 +93,7 @@ pub fn video_rope_axes(head_dim: usize) -> [RopeAxis; 3] {
 pub struct Motus {
     cfg: Config,
     dtype: DType,
+    device: Device,
     video: WanModel,
     action: ActionExpert,
     und: UndExpert,
@@ -104,6 +105,7 @@ impl Motus {
         Ok(Self {
             cfg: cfg.clone(),
             dtype: vb.dtype(),
+            device: vb.device().clone(),
             video: WanModel::new(cfg, vb.pp("video_model.wan_model"))?,
             action: ActionExpert::new(cfg, vb.pp("action_expert"))?,
             und: UndExpert::new(cfg, vb.pp("und_expert"))?,
@@ -117,6 +119,11 @@ impl Motus {
     /// Weight dtype of the GEMMs.
     pub fn dtype(&self) -> DType {
         self.dtype
+    }
+
+    /// The device of the weights.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// `h_u^0 = adapter(VLM last hidden)` (spec §4.4); computed once per replan.

@@ -1,54 +1,70 @@
-//! Cosmos Policy on LIBERO: raw cameras + proprio → DiT input → actions (spec
-//! `cosmos-policy.md` §6).
+//! Cosmos Policy's adapter ([`CosmosAdapter`]): LIBERO cameras + proprio → the joint latent of
+//! the [`Denoiser`] → actions (spec `cosmos-policy.md` §6), one joint branch with one `Joint`
+//! stream and one track (the joint latent `[1, C, T, H, W]`, time axis 2, RES 2ab on the Karras
+//! schedule). Its steps are exactly the native sampler's ([`wamachine_cosmos::sampler`]).
 //!
-//! **Images** (cameras `primary` = agentview, `wrist` = eye-in-hand, rendered 256×256): flipped
-//! vertically, resized to 224×224, center-cropped to ⌊224·√0.9⌋ = 212 and resized back to 224
-//! (antialiased bilinear, [`Image::resize`]), scaled `p/127.5 − 1`. The spec's JPEG round trip at
-//! quality 95 is **not** applied (no JPEG codec in the workspace; it is a lossy re-encoding whose
-//! bytes depend on the encoder, so no Rust codec would reproduce PIL's bit for bit).
+//! **Encoders** ([`CosmosEncoder`]):
+//! - `Vae` (Cosmos Policy): the cameras `primary` (agentview) and `wrist` (eye-in-hand),
+//!   rendered 256×256, are flipped vertically, resized to 224×224, center-cropped to
+//!   ⌊224·√0.9⌋ = 212 and resized back (antialiased bilinear), scaled `p/127.5 − 1`
+//!   ([`Preprocess`]). The spec's JPEG round trip at quality 95 is **not** applied (its bytes depend
+//!   on the encoder; no Rust codec reproduces PIL's). The Wan2.1 VAE encodes a
+//!   `[1, 3, 1 + 4k, 224, 224]` video: one blank frame, then 4 identical frames per latent slot —
+//!   1 blank (proprio), 4 × wrist, 4 × primary; "blank" is 0 in the [−1, 1] space; k = 3 gives
+//!   the 4 conditioning latents.
+//! - `Dct` (the models trained on the reacher, `crates/sim`): camera frames in [0, 1] as
+//!   rendered, each coded by the block DCT ([`crate::dct`]) into its latent slot.
 //!
-//! **State**: the 9-D proprio (gripper qpos 2, EEF position 3, quaternion 4) mapped to [−1, 1]
-//! with `proprio_min` / `proprio_max` of `libero_dataset_statistics.json`; actions un-normalized
-//! with `actions_min` / `actions_max`.
+//! **State**: the proprio mapped to [−1, 1] with `proprio_min` / `proprio_max` of the dataset
+//! statistics ([`Stats`]; LIBERO: gripper qpos 2, EEF position 3, quaternion 4) and injected
+//! into the proprio frame; actions un-normalized with `actions_min` / `actions_max`. Without
+//! statistics (the reacher: its state is already in [−1, 1]) both pass through.
 //!
-//! **VAE input**: a `[1, 3, 1 + 4k, 224, 224]` video — one blank frame, then 4 identical frames
-//! per latent slot: 1 blank (proprio), 4 × wrist, 4 × primary (the layout's frames); "blank" is
-//! the value 0 in the [−1, 1] model-input space. k = 3 gives the 4 conditioning latents. With
-//! Observation Rebinding on, two more blank slots are encoded (k = 5): their latents are the
-//! "pre-injection latents" of frames 4 and 5 that ψ puts back before decoding (the VAE is causal,
-//! so the conditioning latents are unchanged).
+//! **ψ (OR prediction)**, while the actions execute:
+//! - `Vae`: the current observation's video is encoded through two more blank slots (k = 5):
+//!   their latents are the "pre-injection latents" of frames 4 and 5 (the VAE is causal, so the
+//!   first 4 equal the conditioning latents); the final sample with frames 0, 1, 4, 5 replaced by
+//!   them is decoded up to the last future image frame; the predicted wrist / primary images are
+//!   the **last** pixel frame of latent slots 6 / 7 (pixel frames 24 / 28; the spec does not say
+//!   which of the 4 identical frames — the last has the most causal context).
+//! - `Dct`: the generated future wrist / primary latent frames are the predicted conditioning
+//!   latents as they are (no decode / encode round trip), their decoded images the predicted
+//!   camera frames.
 //!
-//! **ψ (OR prediction)**, while the actions execute: the current observation's video is encoded
-//! through two more blank slots (k = 5) — their latents are the "pre-injection latents" of frames
-//! 4 and 5 (the VAE is causal, so the first 4 equal the conditioning latents: the end-to-end
-//! tests check native = stateful bit for bit); the final sample with frames 0, 1, 4, 5 replaced
-//! by them is VAE-decoded up to the last future image frame; the predicted wrist / primary images
-//! are the **last** pixel frame of latent slots 6 / 7 (pixel frames 24 / 28; the spec does not
-//! say which of the 4 identical frames — the last has the most causal context); the predicted
-//! state is the future-proprio readout of frame 5 (already in [−1, 1]). OR compares images in
-//! 0..255 (profile scale 255) and the state in [−1, 1].
+//! In both the predicted state is the future-proprio readout (clamped to [−1, 1] for `Dct`).
+//! OR compares the state in [−1, 1] (profile scale 1) and the images in 0..255 (scale 255).
+//!
+//! **Latent level** (no encoder, [`CosmosAdapter::new`]): observations carry `latents`
+//! `[1, C, T_c, H, W]` (the clean conditioning latents), `state` `[proprio_dim]`, and `primary`
+//! / `wrist` images compared as they are by the OR score: the entry point of the golden-config
+//! tests.
 
+use std::ops::Range;
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Tensor};
-use wamachine_cosmos::libero::MinMax as CosmosMinMax;
-use wamachine_cosmos::stateful::CosmosPolicy;
-use wamachine_cosmos::{Denoiser, Layout};
-use wamachine_stateful::{BranchSample, FieldSpec, ModelError, ModelResult, Observation, ScoreInput};
-use wamachine_text::{T5Encoder, TextTokenizer};
+use candle_core::{DType, Tensor};
+use wamachine_core::{Hidden, SplitDit, Stream};
+use wamachine_cosmos::{Denoiser, DenoiserContext, Layout, MinMax, NoisyLatent, PolicyCondition};
+use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
+use wamachine_stateful::{
+    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
+    TrackSpec, WamModel,
+};
 use wamachine_vae::WanVae;
 
+use crate::adapter::{Adapter, Camera, RawInputs};
+use crate::dct::DctCodec;
 use crate::error::{PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
-use crate::pixels::Pipeline;
-use crate::policy::{Kit, TextStage};
-use crate::stats::{check_state, DatasetStats, Range};
+use crate::stats::{check_state, DatasetStats, Range as StatRange};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Cosmos observation.
 pub const CAMERAS: [&str; 2] = ["primary", "wrist"];
 
-/// Image preprocessing of Cosmos Policy.
+/// Image preprocessing of Cosmos Policy (the VAE encoder's).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Preprocess {
     /// Rendered camera size (H, W).
@@ -72,7 +88,7 @@ impl Preprocess {
         Self { raw, size, crop: (size as f64 * 0.9f64.sqrt()) as usize, flip: true }
     }
 
-    /// One camera: flip, resize, center crop, resize back, scale to [−1, 1]: `[3, size, size]`.
+    /// One camera: flip, resize, center crop, resize back, scale to [−1, 1]: `[size, size, 3]`.
     pub fn image(&self, image: &Image) -> Result<Image> {
         let im = if self.flip { image.flip_vertical() } else { image.clone() };
         let im = im.resize(self.size, self.size)?.center_crop(self.crop, self.crop)?.resize(self.size, self.size)?;
@@ -83,8 +99,8 @@ impl Preprocess {
 /// Min/max normalization of Cosmos (spec §6): `2·(x − min)/(max − min) − 1`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Stats {
-    pub proprio: Range,
-    pub actions: Range,
+    pub proprio: StatRange,
+    pub actions: StatRange,
 }
 
 impl Stats {
@@ -107,9 +123,9 @@ impl Stats {
             .collect()
     }
 
-    fn actions(&self) -> CosmosMinMax {
+    fn actions(&self) -> MinMax {
         let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect();
-        CosmosMinMax { min: f(&self.actions.min), max: f(&self.actions.max) }
+        MinMax { min: f(&self.actions.min), max: f(&self.actions.max) }
     }
 }
 
@@ -128,95 +144,227 @@ pub fn check_geometry(preprocess: &Preprocess, vae: &wamachine_vae::Config, layo
     Ok(())
 }
 
-/// Everything Cosmos needs beyond the DiT.
-pub struct CosmosKit {
-    pub denoiser: Denoiser,
-    pub vae: Arc<WanVae>,
-    pub text: TextStage<T5Encoder>,
-    pub preprocess: Preprocess,
-    pub stats: Stats,
-    /// Decode predicted frames for Observation Rebinding (off: episodes run without ψ).
-    pub forecast: bool,
-    pub device: Device,
+/// How camera frames become conditioning latents.
+#[derive(Clone)]
+pub enum CosmosEncoder {
+    /// The Wan2.1 VAE over the conditioning video, with LIBERO preprocessing.
+    Vae { vae: Arc<WanVae>, preprocess: Preprocess },
+    /// The block-DCT code of each frame (frames in [0, 1], already at the code's size).
+    Dct(Arc<DctCodec>),
 }
 
-impl CosmosKit {
-    pub fn new(
-        denoiser: Denoiser,
-        vae: WanVae,
-        tokenizer: TextTokenizer,
-        encoder: T5Encoder,
-        preprocess: Preprocess,
-        stats: &DatasetStats,
-    ) -> Result<Self> {
-        let layout = denoiser.layout().clone();
-        let stats = Stats::from_file(stats, &layout)?;
-        check_geometry(&preprocess, vae.config(), &layout)?;
-        let device = denoiser.dit().device().clone();
-        Ok(Self {
-            denoiser,
-            vae: Arc::new(vae),
-            text: TextStage::new(tokenizer, encoder),
-            preprocess,
-            stats,
-            forecast: true,
-            device,
+impl CosmosEncoder {
+    /// The raw camera size (H, W) it expects.
+    fn raw_size(&self) -> (usize, usize) {
+        match self {
+            CosmosEncoder::Vae { preprocess, .. } => preprocess.raw,
+            CosmosEncoder::Dct(codec) => (codec.image_size(), codec.image_size()),
+        }
+    }
+
+    /// The model image side.
+    fn size(&self) -> usize {
+        match self {
+            CosmosEncoder::Vae { preprocess, .. } => preprocess.size,
+            CosmosEncoder::Dct(codec) => codec.image_size(),
+        }
+    }
+
+    /// The value range of raw frames (8-bit cameras: 255; rendered [0, 1] frames: 1).
+    fn frame_max(&self) -> f32 {
+        match self {
+            CosmosEncoder::Vae { .. } => 255.0,
+            CosmosEncoder::Dct(_) => 1.0,
+        }
+    }
+
+    /// One raw camera frame → the model image `[size, size, 3]`.
+    fn preprocess(&self, image: &Image) -> Result<Image> {
+        match self {
+            CosmosEncoder::Vae { preprocess, .. } => preprocess.image(image),
+            CosmosEncoder::Dct(_) => Ok(image.clone()),
+        }
+    }
+
+    /// A model image `[3, h, w]` in 0..255 (the OR score's image space).
+    fn pixels(&self, t: &Tensor) -> ModelResult<Tensor> {
+        let t = t.to_dtype(DType::F32)?;
+        Ok(match self {
+            CosmosEncoder::Vae { .. } => ((t + 1.0)? * 127.5)?,
+            CosmosEncoder::Dct(_) => (t * 255.0)?,
         })
     }
 }
 
-impl Kit for CosmosKit {
-    type Pipeline = CosmosPipeline;
+/// Cosmos Policy as a [`WamModel`] (module docs).
+pub struct CosmosAdapter {
+    denoiser: Denoiser,
+    encoder: Option<CosmosEncoder>,
+    text: Option<Tensor>,
+    stats: Option<Stats>,
+    karras: KarrasConfig,
+    spec: ModelSpec,
+    inputs: RawInputs,
+    cuda_graphs: bool,
+    #[cfg(feature = "cuda")]
+    graphs: Option<BlockGraphs<wamachine_cosmos::StepContext, wamachine_cosmos::Condition>>,
+}
 
-    fn id(&self) -> &'static str {
-        "cosmos"
-    }
-
-    /// The task string as is (the shipped T5 embeddings are keyed by it).
-    fn prompt(&self, instruction: &str) -> String {
-        instruction.to_string()
-    }
-
-    fn embed(&mut self, prompt: &str) -> Result<Tensor> {
-        self.text.embed(prompt)
-    }
-
-    fn text_encodes(&self) -> usize {
-        self.text.encodes()
-    }
-
-    fn pipeline(&self, text: &Tensor, _prompt: &str, predictions: bool) -> Result<CosmosPipeline> {
-        let s = self.preprocess.size;
-        let inner =
-            CosmosPolicy::new(self.denoiser.clone(), text.clone(), [3, s, s]).with_action_stats(self.stats.actions());
-        Ok(CosmosPipeline { inner, vae: self.vae.clone(), forecast: self.forecast && predictions, size: s })
-    }
-
-    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
-        let layout = self.denoiser.layout();
-        let mut obs = Observation::new(index);
-        for camera in CAMERAS {
-            let image = self.preprocess.image(raw.camera(camera, &CAMERAS, self.preprocess.raw)?)?;
-            obs.insert(camera, image.to_chw(&self.device)?);
+impl CosmosAdapter {
+    /// The latent-level adapter (module docs): observations carry `latents`, `state` and the
+    /// `primary` / `wrist` images of shape `image` the OR score compares.
+    pub fn new(denoiser: Denoiser, image: [usize; 3]) -> Self {
+        let cfg = denoiser.dit().config().clone();
+        let layout = &cfg.layout;
+        let (b, c, t, h, w) = layout.latent_shape(&cfg, 1);
+        let spec = ModelSpec {
+            id: "cosmos".into(),
+            branches: vec![BranchSpec {
+                name: "joint".into(),
+                streams: vec![Stream::Joint],
+                num_layers: cfg.num_blocks,
+                num_stages: cfg.sampler.num_stages,
+                tracks: vec![TrackSpec::new("joint", [b, c, t, h, w], 2)],
+                prepare_layers: 0,
+            }],
+            observation: vec![
+                FieldSpec::new("latents", [1, c, layout.conditioning_frames, h, w]),
+                FieldSpec::new("state", [layout.proprio_dim]),
+                FieldSpec::new("primary", image),
+                FieldSpec::new("wrist", image),
+            ],
+            device: denoiser.dit().device().clone(),
+        };
+        let inputs = RawInputs { cameras: Vec::new(), state_dim: layout.proprio_dim, frame_max: 255.0 };
+        Self {
+            karras: cfg.sampler.karras(),
+            denoiser,
+            encoder: None,
+            text: None,
+            stats: None,
+            spec,
+            inputs,
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
         }
-        check_state(&raw.state, layout.proprio_dim)?;
-        let state = self.stats.normalize_proprio(&raw.state);
-        obs.insert("state", Tensor::from_vec(state, layout.proprio_dim, &self.device)?);
-        Ok(obs)
     }
-}
 
-/// The Cosmos [`Pipeline`]: VAE encode of the conditioning video, ψ from the decoded future frames.
-pub struct CosmosPipeline {
-    inner: CosmosPolicy,
-    vae: Arc<WanVae>,
-    forecast: bool,
-    size: usize,
-}
+    /// The pixel road: camera frames through `encoder` (their geometry checked against the
+    /// latent grid); observations are then model images and the state.
+    pub fn with_encoder(mut self, encoder: CosmosEncoder) -> Result<Self> {
+        let layout = self.denoiser.layout().clone();
+        if let CosmosEncoder::Vae { vae, preprocess } = &encoder {
+            check_geometry(preprocess, vae.config(), &layout)?;
+        }
+        let s = encoder.size();
+        self.spec.observation = vec![
+            FieldSpec::new("primary", [3, s, s]),
+            FieldSpec::new("wrist", [3, s, s]),
+            FieldSpec::new("state", [layout.proprio_dim]),
+        ];
+        let raw = encoder.raw_size();
+        self.inputs = RawInputs {
+            cameras: CAMERAS.iter().map(|name| Camera { name: name.to_string(), size: raw }).collect(),
+            state_dim: layout.proprio_dim,
+            frame_max: encoder.frame_max(),
+        };
+        self.encoder = Some(encoder);
+        Ok(self)
+    }
 
-impl CosmosPipeline {
+    /// Normalizes the proprio and un-normalizes the actions with the dataset statistics.
+    pub fn with_stats(mut self, stats: &DatasetStats) -> Result<Self> {
+        self.stats = Some(Stats::from_file(stats, self.denoiser.layout())?);
+        Ok(self)
+    }
+
+    /// The instruction's T5 embedding `[1, M, Dc]` (what [`Adapter::with_instruction`] binds).
+    pub fn with_text(mut self, text: Tensor) -> Self {
+        self.text = Some(text);
+        self
+    }
+
+    /// On a CUDA device, runs every block segment as a CUDA graph captured at its first call
+    /// ([`wamachine_core::graphs`]): eager, the host launches a block's ~31 kernels more slowly
+    /// than its small ones run, and the GPU waits. A no-op on the CPU and in builds without the
+    /// `cuda` feature.
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+        #[cfg(feature = "cuda")]
+        {
+            self.graphs = self.cuda_graphs.then(|| BlockGraphs::new(&self.spec.device));
+        }
+        self
+    }
+
+    /// Whether the block segments run as CUDA graphs.
+    pub fn cuda_graphs(&self) -> bool {
+        self.cuda_graphs
+    }
+
+    /// The schedule's rounding (bf16 time inputs for the official bf16 inference).
+    pub fn with_precision(mut self, precision: SchedulePrecision) -> Self {
+        self.karras = self.karras.with_precision(precision);
+        self
+    }
+
+    pub fn denoiser(&self) -> &Denoiser {
+        &self.denoiser
+    }
+
+    pub fn encoder(&self) -> Option<&CosmosEncoder> {
+        self.encoder.as_ref()
+    }
+
     fn layout(&self) -> &Layout {
-        self.inner.denoiser().layout()
+        self.denoiser.layout()
+    }
+
+    /// The solver of a replan (finite check off: the engine checks every output itself).
+    pub fn replan_solver(&self) -> wamachine_solver::Result<ResMultistep> {
+        Ok(ResMultistep::new(self.karras)?.with_finite_check(false))
+    }
+
+    /// The clean latents `g` `[1, C, T, H, W]`: the conditioning `latents`, zeros on the
+    /// generated frames, the proprio `state` injected into its frame.
+    pub fn clean_latents(&self, latents: &Tensor, state: &Tensor) -> ModelResult<Tensor> {
+        let cfg = self.denoiser.dit().config();
+        let layout = &cfg.layout;
+        let (_, c, t, h, w) = layout.latent_shape(cfg, 1);
+        let tc = layout.conditioning_frames;
+        if latents.dims() != [1, c, tc, h, w] {
+            return Err(ModelError::msg(format!(
+                "cosmos: conditioning latents are {:?}, expected [1, {c}, {tc}, {h}, {w}]",
+                latents.dims()
+            )));
+        }
+        let zeros = Tensor::zeros((1, c, t - tc, h, w), DType::F32, latents.device())?;
+        let mut clean = Tensor::cat(&[&latents.to_dtype(DType::F32)?, &zeros], 2)?;
+        if let Some(frame) = layout.proprio_frame {
+            let state = state.to_dtype(DType::F32)?;
+            clean = layout.inject(&clean, frame, &state.reshape((1, layout.proprio_dim))?)?;
+        }
+        Ok(clean)
+    }
+
+    /// The conditioning latents of an observation: its `latents` if it carries them (latent
+    /// level, or a ψ that predicts latents), else the encoder's code of its cameras.
+    fn conditioning(&self, observation: &Observation) -> ModelResult<Tensor> {
+        if let Ok(latents) = observation.get("latents") {
+            return Ok(latents.clone());
+        }
+        match self.encoder.as_ref().ok_or("cosmos: a latent-level adapter needs `latents`")? {
+            CosmosEncoder::Vae { vae, .. } => self.vae_latents(vae, observation),
+            CosmosEncoder::Dct(codec) => {
+                let code = |name: &str| -> ModelResult<Vec<f32>> {
+                    Ok(codec.encode_image(&Image::from_chw(observation.get(name)?).map_err(crate::error::model_err)?))
+                };
+                let state = observation.get("state")?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+                let buf = codec.conditioning(&state, &code("wrist")?, &code("primary")?);
+                Ok(codec.conditioning_latents(buf, observation.get("state")?.device())?)
+            }
+        }
     }
 
     /// The pixel video of an observation: a blank frame, then 4 frames per latent slot `1..slots`.
@@ -239,8 +387,23 @@ impl CosmosPipeline {
         Ok(Tensor::stack(&frames, 1)?.unsqueeze(0)?)
     }
 
-    /// Latent slots ψ encodes: the conditioning frames plus the action and future-proprio slots,
-    /// whose latents of the blank frames are the "pre-injection latents" of the readout.
+    /// The VAE's conditioning latents, checked against the layout.
+    fn vae_latents(&self, vae: &WanVae, observation: &Observation) -> ModelResult<Tensor> {
+        let layout = self.layout();
+        let slots = layout.conditioning_frames;
+        let latents = vae.encode(&self.video(observation, slots)?)?;
+        let (_, _, t, h, w) = latents.dims5()?;
+        if (t, h, w) != (slots, layout.latent_height, layout.latent_width) {
+            return Err(ModelError::msg(format!(
+                "cosmos: the VAE gave latents of {t}×{h}×{w}, the layout needs {slots}×{}×{}",
+                layout.latent_height, layout.latent_width
+            )));
+        }
+        Ok(latents)
+    }
+
+    /// Latent slots the VAE ψ encodes: the conditioning frames plus the action and
+    /// future-proprio slots, whose latents of the blank frames are the "pre-injection latents".
     fn forecast_slots(&self) -> usize {
         let layout = self.layout();
         let mut n = layout.conditioning_frames;
@@ -249,55 +412,15 @@ impl CosmosPipeline {
         }
         n
     }
-}
 
-impl Pipeline for CosmosPipeline {
-    type Inner = CosmosPolicy;
-    type Extra = ();
-
-    fn inner(&self) -> &CosmosPolicy {
-        &self.inner
-    }
-
-    fn observation_fields(&self) -> Vec<FieldSpec> {
-        let s = self.size;
-        vec![
-            FieldSpec::new("primary", [3, s, s]),
-            FieldSpec::new("wrist", [3, s, s]),
-            FieldSpec::new("state", [self.layout().proprio_dim]),
-        ]
-    }
-
-    fn encode(&self, observation: &Observation) -> ModelResult<(Observation, ())> {
-        let layout = self.layout();
-        let slots = layout.conditioning_frames;
-        let latents = self.vae.encode(&self.video(observation, slots)?)?;
-        let (_, _, t, h, w) = latents.dims5()?;
-        if (t, h, w) != (slots, layout.latent_height, layout.latent_width) {
-            return Err(ModelError::msg(format!(
-                "cosmos: the VAE gave latents of {t}×{h}×{w}, the layout needs {slots}×{}×{}",
-                layout.latent_height, layout.latent_width
-            )));
-        }
-        let inner = Observation::new(observation.index)
-            .with("latents", latents)
-            .with("state", observation.get("state")?.clone());
-        Ok((inner, ()))
-    }
-
-    fn forecast(&self, samples: &[BranchSample], _: &(), current: &Observation) -> ModelResult<Option<Observation>> {
-        if !self.forecast {
-            return Ok(None);
-        }
+    /// The VAE ψ (module docs).
+    fn vae_forecast(&self, vae: &WanVae, sample: &Tensor, current: &Observation) -> ModelResult<Option<Observation>> {
         let layout = self.layout();
         let (Some(fw), Some(fp)) = (layout.future_wrist_frame, layout.future_primary_frame) else {
             return Ok(None);
         };
-        let sample = samples.first().ok_or("no sample")?.tracks[0].to_dtype(DType::F32)?;
-        // the pre-injection latents: the current observation's video through the blank action
-        // and future-proprio slots (off the O2A path: ψ runs while the actions execute; the VAE
-        // is causal, so its first slots equal the conditioning latents of the replan)
-        let z = self.vae.encode(&self.video(current, self.forecast_slots())?)?;
+        // off the O2A path: ψ runs while the actions execute
+        let z = vae.encode(&self.video(current, self.forecast_slots())?)?;
         // spec §6 readout: pre-injection latents back on frames 0, 1, 4, 5; decode up to the
         // last future image slot (the VAE is causal, later frames do not matter)
         let keep = [Some(0), layout.proprio_frame, Some(layout.action_frame), layout.future_proprio_frame];
@@ -306,35 +429,219 @@ impl Pipeline for CosmosPipeline {
         let frames = (0..upto)
             .map(|k| if keep.contains(&Some(k)) && k < z_frames { z.narrow(2, k, 1) } else { sample.narrow(2, k, 1) })
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let video = self.vae.decode(&Tensor::cat(&frames, 2)?)?;
+        let video = vae.decode(&Tensor::cat(&frames, 2)?)?;
         let frame = |slot: usize| -> ModelResult<Tensor> { Ok(video.narrow(2, 4 * slot, 1)?.squeeze(2)?.squeeze(0)?) };
-        let mut predicted = Observation::new(current.index + 1).with("wrist", frame(fw)?).with("primary", frame(fp)?);
-        let state = match layout.read_future_proprio(&sample)? {
+        let state = match layout.read_future_proprio(sample)? {
             Some(p) => p.squeeze(0)?,
             None => current.get("state")?.clone(),
         };
-        predicted.insert("state", state);
-        Ok(Some(predicted))
+        Ok(Some(
+            Observation::new(current.index + 1)
+                .with("wrist", frame(fw)?)
+                .with("primary", frame(fp)?)
+                .with("state", state),
+        ))
     }
 
-    /// Profile §5: state in [−1, 1] (scale 1), images as 0..255 (scale 255).
+    /// The DCT ψ (module docs).
+    fn dct_forecast(
+        &self,
+        codec: &DctCodec,
+        sample: &Tensor,
+        current: &Observation,
+    ) -> ModelResult<Option<Observation>> {
+        let l = self.layout();
+        let (Some(fw), Some(fq)) = (l.future_wrist_frame, l.future_primary_frame) else {
+            return Ok(None);
+        };
+        let Some(proprio) = l.read_future_proprio(sample)? else {
+            return Ok(None);
+        };
+        let device = sample.device().clone();
+        let state: Vec<f32> =
+            proprio.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let buf = sample.flatten_all()?.to_vec1::<f32>()?;
+        let (wrist, primary) = (codec.frame(&buf, fw), codec.frame(&buf, fq));
+        let image = |frame: &[f32]| codec.decode_image(frame).to_chw(&device).map_err(crate::error::model_err);
+        let latents = codec.conditioning_latents(codec.conditioning(&state, &wrist, &primary), &device)?;
+        let n = state.len();
+        Ok(Some(
+            Observation::new(current.index + 1)
+                .with("latents", latents)
+                .with("state", Tensor::from_vec(state, n, &device)?)
+                .with("primary", image(&primary)?)
+                .with("wrist", image(&wrist)?),
+        ))
+    }
+
+    fn rebuild(&self, text: Option<Tensor>) -> Self {
+        Self {
+            denoiser: self.denoiser.clone(),
+            encoder: self.encoder.clone(),
+            text,
+            stats: self.stats.clone(),
+            karras: self.karras,
+            spec: self.spec.clone(),
+            inputs: self.inputs.clone(),
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
+        }
+        .with_cuda_graphs(self.cuda_graphs)
+    }
+}
+
+impl WamModel for CosmosAdapter {
+    type Condition = PolicyCondition;
+    type StepCtx = DenoiserContext;
+
+    fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    fn condition(&self, observation: &Observation) -> ModelResult<PolicyCondition> {
+        let text = self.text.as_ref().ok_or("cosmos: no instruction embedding bound")?;
+        let latents = self.conditioning(observation)?;
+        let clean = self.clean_latents(&latents, observation.get("state")?)?;
+        Ok(self.denoiser.prepare(text, &clean, None)?)
+    }
+
+    fn solver(&self, _branch: usize, _track: usize, _cond: &PolicyCondition) -> ModelResult<Box<dyn Solver>> {
+        Ok(Box::new(self.replan_solver()?))
+    }
+
+    fn embed(
+        &self,
+        _branch: usize,
+        input: &StepInput,
+        cond: &PolicyCondition,
+    ) -> ModelResult<(Hidden, DenoiserContext)> {
+        let track = &input.tracks[0];
+        let noisy = NoisyLatent::new(track.latent.clone(), track.sigma)?;
+        Ok(self.denoiser.embed(&noisy, cond)?)
+    }
+
+    fn blocks(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        layers: Range<usize>,
+        ctx: &DenoiserContext,
+        cond: &PolicyCondition,
+    ) -> ModelResult<Hidden> {
+        #[cfg(feature = "cuda")]
+        if let Some(g) = &self.graphs {
+            let dit = self.denoiser.dit();
+            return Ok(g.run(&h, layers, &ctx.dit, cond.dit(), |h, l, s, c| dit.blocks(h, l, s, c))?);
+        }
+        Ok(self.denoiser.blocks(h, layers, ctx, cond)?)
+    }
+
+    fn output(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        ctx: &DenoiserContext,
+        _input: &StepInput,
+        cond: &PolicyCondition,
+    ) -> ModelResult<Vec<Tensor>> {
+        Ok(vec![self.denoiser.output(h, ctx, cond)?])
+    }
+
+    /// The action frame averaged over its repeats (spec §6), `[chunk, dim]`, un-normalized
+    /// with the statistics.
+    fn readout(&self, samples: &[BranchSample], _cond: &PolicyCondition) -> ModelResult<Tensor> {
+        let actions = self.layout().read_actions(&samples[0].tracks[0])?.squeeze(0)?;
+        Ok(match &self.stats {
+            Some(stats) => stats.actions().unnormalize(&actions)?,
+            None => actions,
+        })
+    }
+
+    fn forecast(
+        &self,
+        samples: &[BranchSample],
+        _cond: &PolicyCondition,
+        current: &Observation,
+    ) -> ModelResult<Option<Observation>> {
+        let Some(encoder) = &self.encoder else { return Ok(None) };
+        let sample = samples.first().ok_or("cosmos ψ: no final sample")?.tracks[0].to_dtype(DType::F32)?;
+        match encoder {
+            CosmosEncoder::Vae { vae, .. } => self.vae_forecast(vae, &sample, current),
+            CosmosEncoder::Dct(codec) => self.dct_forecast(codec, &sample, current),
+        }
+    }
+
+    /// Profile §5: the state in [−1, 1] (scale 1), images in 0..255 (scale 255); at latent
+    /// level every field as it is.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        let pixels = |t: &Tensor| -> ModelResult<Tensor> { Ok(((t.to_dtype(DType::F32)? + 1.0)? * 127.5)?) };
+        let Some(encoder) = &self.encoder else {
+            return default_score_inputs(predicted, real);
+        };
         let mut out = vec![ScoreInput {
             name: "state".into(),
             predicted: predicted.get("state")?.to_dtype(DType::F32)?,
             real: real.get("state")?.to_dtype(DType::F32)?,
             delta: None,
         }];
-        for camera in ["primary", "wrist"] {
+        for camera in CAMERAS {
             out.push(ScoreInput {
                 name: camera.into(),
-                predicted: pixels(predicted.get(camera)?)?,
-                real: pixels(real.get(camera)?)?,
+                predicted: encoder.pixels(predicted.get(camera)?)?,
+                real: encoder.pixels(real.get(camera)?)?,
                 delta: None,
             });
         }
         Ok(out)
+    }
+}
+
+/// Every field of the real observation, compared as it is ([`WamModel::score_inputs`]'s default).
+fn default_score_inputs(predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
+    real.fields()
+        .map(|(name, u)| {
+            Ok(ScoreInput {
+                name: name.to_string(),
+                predicted: predicted.get(name)?.clone(),
+                real: u.clone(),
+                delta: None,
+            })
+        })
+        .collect()
+}
+
+impl Adapter for CosmosAdapter {
+    fn inputs(&self) -> &RawInputs {
+        &self.inputs
+    }
+
+    /// The task string as it is (the shipped T5 embeddings are keyed by it).
+    fn prompt(&self, instruction: &str) -> String {
+        instruction.to_string()
+    }
+
+    fn with_instruction(&self, _prompt: &str, text: &Tensor) -> Result<Self> {
+        Ok(self.rebuild(Some(text.clone())))
+    }
+
+    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
+        let encoder = self.encoder.as_ref().ok_or_else(|| {
+            PolicyError::Usage("cosmos: a latent-level adapter takes model-input observations".into())
+        })?;
+        let device = &self.spec.device;
+        let layout = self.layout();
+        let mut obs = Observation::new(index);
+        for camera in CAMERAS {
+            let image = encoder.preprocess(raw.camera(camera, &CAMERAS, encoder.raw_size())?)?;
+            obs.insert(camera, image.to_chw(device)?);
+        }
+        check_state(&raw.state, layout.proprio_dim)?;
+        let state = match &self.stats {
+            Some(stats) => stats.normalize_proprio(&raw.state),
+            None => raw.state.iter().map(|v| *v as f32).collect(),
+        };
+        obs.insert("state", Tensor::from_vec(state, layout.proprio_dim, device)?);
+        Ok(obs)
     }
 }
 
@@ -386,10 +693,11 @@ mod tests {
 
     #[test]
     fn full_size_geometry() {
-        // 224 / 8 = 28 latents (spec §6), the tiny one 32 / 8 = 4; a mismatch is named
+        // 224 / 8 = 28 latents (spec §6), the small one 32 / 8 = 4; a mismatch is named
         let v = wamachine_vae::Config::wan21();
         check_geometry(&Preprocess::libero(), &v, &Layout::libero()).unwrap();
-        check_geometry(&Preprocess::new((40, 40), 32), &v, &crate::tiny::cosmos_config().layout).unwrap();
+        let small = crate::build::cosmos_config(crate::build::Size::Small);
+        check_geometry(&Preprocess::new((40, 40), 32), &v, &small.layout).unwrap();
         let e = check_geometry(&Preprocess::new((256, 256), 256), &v, &Layout::libero()).unwrap_err().to_string();
         assert!(e.contains("32×32 latents") && e.contains("28×28"), "{e}");
     }

@@ -25,16 +25,16 @@ pub enum PolicyError {
     Usage(String),
     /// The text encoder or its tokenizer.
     #[error("text encoder: {0}")]
-    Text(#[from] wamachine_text::CacheError),
+    Text(Box<wamachine_text::CacheError>),
     /// The tokenizer file of a text encoder.
     #[error("tokenizer: {0}")]
-    Tokenizer(#[from] wamachine_text::TokenizerError),
+    Tokenizer(Box<wamachine_text::TokenizerError>),
     /// The VLM processor (Motus).
     #[error("VLM processor: {0}")]
-    Vlm(#[from] wamachine_qwen3vl::ProcessorError),
+    Vlm(Box<wamachine_qwen3vl::ProcessorError>),
     /// The stateful engine (it names the model and the stage).
     #[error(transparent)]
-    Engine(#[from] EngineError),
+    Engine(Box<EngineError>),
     /// A model-side step outside the engine.
     #[error("{0}")]
     Model(String),
@@ -53,6 +53,30 @@ impl PolicyError {
 
     pub fn stats(source_name: impl Into<String>, reason: impl Into<String>) -> Self {
         Self::Stats { source_name: source_name.into(), reason: reason.into() }
+    }
+}
+
+impl From<wamachine_text::CacheError> for PolicyError {
+    fn from(e: wamachine_text::CacheError) -> Self {
+        PolicyError::Text(Box::new(e))
+    }
+}
+
+impl From<wamachine_text::TokenizerError> for PolicyError {
+    fn from(e: wamachine_text::TokenizerError) -> Self {
+        PolicyError::Tokenizer(Box::new(e))
+    }
+}
+
+impl From<wamachine_qwen3vl::ProcessorError> for PolicyError {
+    fn from(e: wamachine_qwen3vl::ProcessorError) -> Self {
+        PolicyError::Vlm(Box::new(e))
+    }
+}
+
+impl From<EngineError> for PolicyError {
+    fn from(e: EngineError) -> Self {
+        PolicyError::Engine(Box::new(e))
     }
 }
 

@@ -1,10 +1,17 @@
-//! Fast-WAM-IDM on LIBERO: raw cameras + proprio → model inputs → actions (spec
-//! `fast-wam-idm.md` §6.1, §6.2, §6.4, §7.2).
+//! Fast-WAM-IDM's adapter ([`FastWamAdapter`]) on LIBERO: cameras + proprio → model inputs →
+//! actions (spec `fast-wam-idm.md` §6.1, §6.2, §6.4, §7.2), two branches run one after the
+//! other exactly as the native [`wamachine_fastwam::idm::replan`]:
+//!
+//! - branch 0 `video`: the video DiT, one `Video` stream, track `video` `[1, C, T, H, W]` (time
+//!   axis 2), shifted flow Euler with the frame-0 reset to the observation latent;
+//! - branch 1 `action`: the action DiT, one `Action` stream, track `action` `[1, S_a, A]` (time
+//!   axis 1); its condition needs the final video latent, so `prepare_branch` runs the t = 0
+//!   prefill (counted as `video.num_layers` layer evaluations).
 //!
 //! **Images** (cameras `primary` = `agentview_image`, `wrist` = `robot0_eye_in_hand_image`,
 //! rendered 256×256): rotated 180°, center-crop-resized to 224×224 (antialiased bilinear; a
-//! plain resize for square renders), concatenated side by side `[primary | wrist]` → 224×448,
-//! scaled `x·2/255 − 1`; VAE-encoded as a 1-frame video → the first-frame latent.
+//! plain resize for square renders), scaled `x·2/255 − 1`, concatenated side by side
+//! `[primary | wrist]` → 224×448 and VAE-encoded as a 1-frame video → the first-frame latent.
 //!
 //! **State**: the 8-D proprio (EEF position 3, axis-angle 3, gripper qpos 2) normalized with the
 //! dataset stats (`x·scale + offset`, dims with range < 1e-4 only shifted) and clamped to
@@ -22,23 +29,33 @@
 //! after the next observation; CONVENTIONS "OR predicted frame"), split back into the primary
 //! and wrist halves. Fast-WAM predicts no proprio: the predicted state is the current one (the
 //! profile scores the two images only, in [−1, 1]).
+//!
+//! **Latent level** (no encoder, [`FastWamAdapter::new`]): observations carry `latent`
+//! `[1, C, 1, H, W]`, `state` and `primary` / `wrist` images compared as they are by the OR
+//! score.
 
+use std::ops::Range;
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Tensor};
-use wamachine_fastwam::postprocess::MinMax;
-use wamachine_fastwam::stateful::FastWamPolicy;
-use wamachine_fastwam::FastWam;
-use wamachine_stateful::{BranchSample, FieldSpec, ModelError, ModelResult, Observation, ScoreInput};
-use wamachine_text::{TextTokenizer, Umt5Encoder};
+use candle_core::{DType, Tensor};
+use wamachine_core::{Hidden, SplitDit, Stream};
+use wamachine_fastwam::postprocess::{executable_actions, MinMax};
+use wamachine_fastwam::{idm, ActionCondition, ActionStep, FastWam, PrefillCache, StepInput as DitInput};
+use wamachine_fastwam::{VideoCondition, VideoStep};
+use wamachine_solver::{SchedulePrecision, Solver};
+use wamachine_stateful::{
+    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
+    TrackSpec, WamModel,
+};
 use wamachine_vae::WanVae;
 
+use crate::adapter::{Adapter, Camera, RawInputs};
 use crate::error::{PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
-use crate::pixels::Pipeline;
-use crate::policy::{Kit, TextStage};
 use crate::stats::{check_state, DatasetStats};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Fast-WAM observation.
 pub const CAMERAS: [&str; 2] = ["primary", "wrist"];
@@ -86,109 +103,6 @@ pub fn check_geometry(
     Ok(())
 }
 
-/// Everything Fast-WAM needs beyond the DiTs.
-pub struct FastWamKit {
-    pub model: FastWam,
-    pub vae: Arc<WanVae>,
-    pub text: TextStage<Umt5Encoder>,
-    pub preprocess: Preprocess,
-    pub proprio: MinMax,
-    pub actions: MinMax,
-    /// Actions executed per replan (10), for ψ's frame choice.
-    pub replan_steps: usize,
-    /// Control steps per decoded video frame (`action_video_freq_ratio` 4).
-    pub video_ratio: usize,
-    pub forecast: bool,
-    pub device: Device,
-}
-
-impl FastWamKit {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        model: FastWam,
-        vae: WanVae,
-        tokenizer: TextTokenizer,
-        encoder: Umt5Encoder,
-        preprocess: Preprocess,
-        stats: &DatasetStats,
-        replan_steps: usize,
-        device: &Device,
-    ) -> Result<Self> {
-        let cfg = model.config().clone();
-        let proprio = stats.range(&["proprio"], cfg.proprio_dim)?;
-        let actions = stats.range(&["action", "actions"], cfg.action.action_dim)?;
-        check_geometry(&preprocess, vae.config(), &cfg.sizes)?;
-        Ok(Self {
-            model,
-            vae: Arc::new(vae),
-            text: TextStage::new(tokenizer, encoder),
-            preprocess,
-            proprio: MinMax::new(&proprio.min, &proprio.max)?,
-            actions: MinMax::new(&actions.min, &actions.max)?,
-            replan_steps,
-            video_ratio: 4,
-            forecast: true,
-            device: device.clone(),
-        })
-    }
-}
-
-impl Kit for FastWamKit {
-    type Pipeline = FastWamPipeline;
-
-    fn id(&self) -> &'static str {
-        "fastwam"
-    }
-
-    fn prompt(&self, instruction: &str) -> String {
-        format!("{PROMPT}{instruction}")
-    }
-
-    fn embed(&mut self, prompt: &str) -> Result<Tensor> {
-        self.text.embed(prompt)
-    }
-
-    fn text_encodes(&self) -> usize {
-        self.text.encodes()
-    }
-
-    fn pipeline(&self, text: &Tensor, _prompt: &str, predictions: bool) -> Result<FastWamPipeline> {
-        let (h, w) = self.preprocess.size;
-        let inner =
-            FastWamPolicy::new(self.model.clone(), text.clone(), [3, h, w]).with_action_stats(self.actions.clone());
-        Ok(FastWamPipeline {
-            inner,
-            vae: self.vae.clone(),
-            size: (h, w),
-            frame_step: (self.replan_steps, self.video_ratio),
-            forecast: self.forecast && predictions,
-        })
-    }
-
-    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
-        let mut obs = Observation::new(index);
-        for camera in CAMERAS {
-            let image = self.preprocess.image(raw.camera(camera, &CAMERAS, self.preprocess.raw)?)?;
-            obs.insert(camera, image.to_chw(&self.device)?);
-        }
-        let dims = self.model.config().proprio_dim;
-        check_state(&raw.state, dims)?;
-        let state: Vec<f32> = self.proprio.normalize_proprio(&raw.state).into_iter().map(|v| v as f32).collect();
-        obs.insert("state", Tensor::from_vec(state, dims, &self.device)?);
-        Ok(obs)
-    }
-}
-
-/// The Fast-WAM [`Pipeline`].
-pub struct FastWamPipeline {
-    inner: FastWamPolicy,
-    vae: Arc<WanVae>,
-    size: (usize, usize),
-    /// (executed actions per replan, control steps per decoded frame)
-    frame_step: (usize, usize),
-    forecast: bool,
-}
-
 /// The decoded frame ψ uses out of `frames` when the next observation comes after
 /// `replan_steps` actions and a decoded frame spans `ratio` control steps: the nearest to
 /// `replan_steps / ratio`, ties to the later frame.
@@ -197,27 +111,221 @@ pub fn predicted_frame(replan_steps: usize, ratio: usize, frames: usize) -> usiz
     ((2 * replan_steps + ratio) / (2 * ratio)).min(frames.saturating_sub(1))
 }
 
-impl Pipeline for FastWamPipeline {
-    type Inner = FastWamPolicy;
-    type Extra = ();
+/// The VAE and the preprocessing of the pixel road.
+#[derive(Clone)]
+pub struct FastWamEncoder {
+    pub vae: Arc<WanVae>,
+    pub preprocess: Preprocess,
+    /// Actions executed per replan (10 of 32), for ψ's frame choice.
+    pub replan_steps: usize,
+    /// Control steps per decoded video frame (`action_video_freq_ratio` 4).
+    pub video_ratio: usize,
+}
 
-    fn inner(&self) -> &FastWamPolicy {
-        &self.inner
+/// The dataset statistics of proprio and actions.
+#[derive(Clone, Debug)]
+struct Stats {
+    proprio: MinMax,
+    actions: MinMax,
+}
+
+/// The condition of one replan: the context `[text ; proprio]`, the video condition, the
+/// observation latent, and — after the prefill — the action condition.
+pub struct FastWamCondition {
+    context: Tensor,
+    video: VideoCondition,
+    first_frame: Tensor,
+    action: Option<ActionCondition>,
+}
+
+impl FastWamCondition {
+    pub fn video(&self) -> &VideoCondition {
+        &self.video
     }
 
-    fn observation_fields(&self) -> Vec<FieldSpec> {
-        let (h, w) = self.size;
-        vec![
+    /// The action condition, once the prefill has run.
+    pub fn action(&self) -> Option<&ActionCondition> {
+        self.action.as_ref()
+    }
+}
+
+/// The per-forward context of either branch.
+pub enum FastWamStep {
+    Video(VideoStep),
+    Action(ActionStep),
+}
+
+/// CUDA graphs of both experts' block segments ([`FastWamAdapter::with_cuda_graphs`]).
+#[cfg(feature = "cuda")]
+struct Graphs {
+    video: BlockGraphs<VideoStep, VideoCondition>,
+    action: BlockGraphs<ActionStep, ActionCondition>,
+}
+
+/// Fast-WAM-IDM as a [`WamModel`] (module docs).
+pub struct FastWamAdapter {
+    model: FastWam,
+    encoder: Option<FastWamEncoder>,
+    text: Option<Tensor>,
+    stats: Option<Stats>,
+    precision: SchedulePrecision,
+    spec: ModelSpec,
+    inputs: RawInputs,
+    cuda_graphs: bool,
+    #[cfg(feature = "cuda")]
+    graphs: Option<Graphs>,
+}
+
+impl FastWamAdapter {
+    /// The latent-level adapter (module docs); `image` the `[3, h, w]` size of each camera image
+    /// the OR score compares.
+    pub fn new(model: FastWam, image: [usize; 3]) -> Self {
+        let cfg = model.config().clone();
+        let s = &cfg.sizes;
+        let spec = ModelSpec {
+            id: "fastwam".into(),
+            branches: vec![
+                BranchSpec {
+                    name: "video".into(),
+                    streams: vec![Stream::Video],
+                    num_layers: cfg.video.num_layers,
+                    num_stages: cfg.sampler.num_inference_steps,
+                    tracks: vec![TrackSpec::new(
+                        "video",
+                        [1, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width],
+                        2,
+                    )],
+                    prepare_layers: 0,
+                },
+                BranchSpec {
+                    name: "action".into(),
+                    streams: vec![Stream::Action],
+                    num_layers: cfg.action.num_layers,
+                    num_stages: cfg.sampler.num_inference_steps,
+                    tracks: vec![TrackSpec::new("action", [1, s.action_horizon, cfg.action.action_dim], 1)],
+                    // the t = 0 video prefill of every layer's K/V
+                    prepare_layers: cfg.video.num_layers,
+                },
+            ],
+            observation: vec![
+                FieldSpec::new("latent", [1, cfg.video.in_dim, 1, s.latent_height, s.latent_width]),
+                FieldSpec::new("state", [cfg.proprio_dim]),
+                FieldSpec::new("primary", image),
+                FieldSpec::new("wrist", image),
+            ],
+            device: model.device().clone(),
+        };
+        let inputs = RawInputs { cameras: Vec::new(), state_dim: cfg.proprio_dim, frame_max: 255.0 };
+        Self {
+            model,
+            encoder: None,
+            text: None,
+            stats: None,
+            precision: SchedulePrecision::F32,
+            spec,
+            inputs,
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
+        }
+    }
+
+    /// The pixel road: the cameras through `encoder` (geometry checked against the latent grid).
+    pub fn with_encoder(mut self, encoder: FastWamEncoder) -> Result<Self> {
+        let cfg = self.model.config();
+        check_geometry(&encoder.preprocess, encoder.vae.config(), &cfg.sizes)?;
+        let (h, w) = encoder.preprocess.size;
+        self.spec.observation = vec![
             FieldSpec::new("primary", [3, h, w]),
             FieldSpec::new("wrist", [3, h, w]),
-            FieldSpec::new("state", [self.inner.model().config().proprio_dim]),
-        ]
+            FieldSpec::new("state", [cfg.proprio_dim]),
+        ];
+        let raw = encoder.preprocess.raw;
+        self.inputs.cameras = CAMERAS.iter().map(|name| Camera { name: name.to_string(), size: raw }).collect();
+        self.encoder = Some(encoder);
+        Ok(self)
     }
 
-    fn encode(&self, observation: &Observation) -> ModelResult<(Observation, ())> {
-        let s = &self.inner.model().config().sizes;
+    /// Normalizes the proprio and post-processes chunks into executable actions (denormalised,
+    /// gripper binarised) with the dataset statistics.
+    pub fn with_stats(mut self, stats: &DatasetStats) -> Result<Self> {
+        let cfg = self.model.config();
+        let proprio = stats.range(&["proprio"], cfg.proprio_dim)?;
+        let actions = stats.range(&["action", "actions"], cfg.action.action_dim)?;
+        self.stats = Some(Stats {
+            proprio: MinMax::new(&proprio.min, &proprio.max)?,
+            actions: MinMax::new(&actions.min, &actions.max)?,
+        });
+        Ok(self)
+    }
+
+    /// `[1, L_t, text_dim]`: the umT5 embedding of the episode's prompt (padded rows zeroed).
+    pub fn with_text(mut self, text: Tensor) -> Self {
+        self.text = Some(text);
+        self
+    }
+
+    /// On a CUDA device, runs every block segment of both experts as a CUDA graph, captured at
+    /// its first call ([`wamachine_core::graphs`]): the action expert's 32 tokens make eager
+    /// launches host-bound. A no-op on the CPU and in builds without the `cuda` feature.
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+        #[cfg(feature = "cuda")]
+        {
+            let device = self.spec.device.clone();
+            self.graphs = self
+                .cuda_graphs
+                .then(|| Graphs { video: BlockGraphs::new(&device), action: BlockGraphs::new(&device) });
+        }
+        self
+    }
+
+    /// Whether the block segments run as CUDA graphs.
+    pub fn cuda_graphs(&self) -> bool {
+        self.cuda_graphs
+    }
+
+    /// The schedule's rounding (`Bf16Inputs` for the official bf16 eval).
+    pub fn with_precision(mut self, precision: SchedulePrecision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    pub fn model(&self) -> &FastWam {
+        &self.model
+    }
+
+    pub fn precision(&self) -> SchedulePrecision {
+        self.precision
+    }
+
+    /// The prefill of the final video latent (spec §4.4); its blocks replayed as a CUDA graph
+    /// with the video steps' buffers when graphs are on.
+    fn prefill(&self, latent: &Tensor, cond: &VideoCondition) -> ModelResult<PrefillCache> {
+        #[cfg(feature = "cuda")]
+        if let Some(g) = &self.graphs {
+            return Ok(self.model.video().prefill_graphed(&g.video, latent, cond)?);
+        }
+        Ok(self.model.prefill(latent, cond)?)
+    }
+
+    /// `ctx = [text ; proprio_encoder(state)]` of an observation.
+    pub fn context(&self, observation: &Observation) -> ModelResult<Tensor> {
+        let text = self.text.as_ref().ok_or("fastwam: no instruction embedding bound")?;
+        let state = observation.get("state")?;
+        let proprio = self.model.config().proprio_dim;
+        Ok(self.model.context(text, &state.to_dtype(DType::F32)?.reshape((1, proprio))?)?)
+    }
+
+    /// The first-frame latent: the observation's `latent`, or the VAE code of its cameras.
+    fn first_frame(&self, observation: &Observation) -> ModelResult<Tensor> {
+        if let Ok(latent) = observation.get("latent") {
+            return Ok(latent.clone());
+        }
+        let encoder = self.encoder.as_ref().ok_or("fastwam: a latent-level adapter needs `latent`")?;
+        let s = &self.model.config().sizes;
         let image = Tensor::cat(&[observation.get("primary")?, observation.get("wrist")?], 2)?;
-        let latent = self.vae.encode(&image.unsqueeze(1)?.unsqueeze(0)?)?;
+        let latent = encoder.vae.encode(&image.unsqueeze(1)?.unsqueeze(0)?)?;
         let (_, _, t, h, w) = latent.dims5()?;
         if (t, h, w) != (1, s.latent_height, s.latent_width) {
             return Err(ModelError::msg(format!(
@@ -225,20 +333,147 @@ impl Pipeline for FastWamPipeline {
                 s.latent_height, s.latent_width
             )));
         }
-        let inner =
-            Observation::new(observation.index).with("latent", latent).with("state", observation.get("state")?.clone());
-        Ok((inner, ()))
+        Ok(latent)
     }
 
-    fn forecast(&self, samples: &[BranchSample], _: &(), current: &Observation) -> ModelResult<Option<Observation>> {
-        if !self.forecast {
-            return Ok(None);
+    fn rebuild(&self, text: Option<Tensor>) -> Self {
+        Self {
+            model: self.model.clone(),
+            encoder: self.encoder.clone(),
+            text,
+            stats: self.stats.clone(),
+            precision: self.precision,
+            spec: self.spec.clone(),
+            inputs: self.inputs.clone(),
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
         }
+        .with_cuda_graphs(self.cuda_graphs)
+    }
+}
+
+impl WamModel for FastWamAdapter {
+    type Condition = FastWamCondition;
+    type StepCtx = FastWamStep;
+
+    fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    fn condition(&self, observation: &Observation) -> ModelResult<FastWamCondition> {
+        let s = &self.model.config().sizes;
+        let context = self.context(observation)?;
+        let video = self.model.video_condition(&context, (s.latent_frames, s.latent_height, s.latent_width))?;
+        let first_frame = self.first_frame(observation)?;
+        Ok(FastWamCondition { context, video, first_frame, action: None })
+    }
+
+    fn solver(&self, branch: usize, _track: usize, cond: &FastWamCondition) -> ModelResult<Box<dyn Solver>> {
+        let cfg = self.model.config();
+        Ok(if branch == 0 {
+            Box::new(idm::video_solver(cfg, &cond.first_frame, self.precision)?.with_finite_check(false))
+        } else {
+            Box::new(idm::action_solver(cfg, self.precision)?.with_finite_check(false))
+        })
+    }
+
+    /// The action branch's prefill of the final video latent (spec §4.4). Replaces any earlier
+    /// one of the same condition.
+    fn prepare_branch(&self, branch: usize, cond: &mut FastWamCondition, earlier: &[BranchSample]) -> ModelResult<()> {
+        if branch == 1 {
+            let video = earlier.first().ok_or("the action branch needs the final video latent")?;
+            let prefill = self.prefill(&video.tracks[0], &cond.video)?;
+            cond.action = Some(self.model.action_condition(&cond.context, prefill)?);
+        }
+        Ok(())
+    }
+
+    fn embed(&self, branch: usize, input: &StepInput, cond: &FastWamCondition) -> ModelResult<(Hidden, FastWamStep)> {
+        let track = &input.tracks[0];
+        let dit_input = DitInput { latent: track.latent.clone(), t: track.time };
+        if branch == 0 {
+            let (h, step) = self.model.video().embed(&dit_input, &cond.video)?;
+            Ok((h, FastWamStep::Video(step)))
+        } else {
+            let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+            let (h, step) = self.model.action().embed(&dit_input, action)?;
+            Ok((h, FastWamStep::Action(step)))
+        }
+    }
+
+    fn blocks(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        layers: Range<usize>,
+        ctx: &FastWamStep,
+        cond: &FastWamCondition,
+    ) -> ModelResult<Hidden> {
+        let (video, action) = (self.model.video(), self.model.action());
+        match ctx {
+            FastWamStep::Video(step) => {
+                #[cfg(feature = "cuda")]
+                if let Some(g) = &self.graphs {
+                    return Ok(g.video.run(&h, layers, step, &cond.video, |h, l, s, c| video.blocks(h, l, s, c))?);
+                }
+                Ok(video.blocks(h, layers, step, &cond.video)?)
+            }
+            FastWamStep::Action(step) => {
+                let cond = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+                #[cfg(feature = "cuda")]
+                if let Some(g) = &self.graphs {
+                    return Ok(g.action.run(&h, layers, step, cond, |h, l, s, c| action.blocks(h, l, s, c))?);
+                }
+                Ok(action.blocks(h, layers, step, cond)?)
+            }
+        }
+    }
+
+    fn output(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        ctx: &FastWamStep,
+        _input: &StepInput,
+        cond: &FastWamCondition,
+    ) -> ModelResult<Vec<Tensor>> {
+        let v = match ctx {
+            FastWamStep::Video(step) => self.model.video().output(h, step, &cond.video)?,
+            FastWamStep::Action(step) => {
+                let action = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
+                self.model.action().output(h, step, action)?
+            }
+        };
+        Ok(vec![v])
+    }
+
+    /// The action chunk `[S_a, A]`: normalised units, or executable actions with statistics.
+    fn readout(&self, samples: &[BranchSample], _cond: &FastWamCondition) -> ModelResult<Tensor> {
+        let chunk = samples.get(1).ok_or("no action sample")?.tracks[0].squeeze(0)?.to_dtype(DType::F32)?;
+        match &self.stats {
+            None => Ok(chunk),
+            Some(stats) => {
+                let rows = executable_actions(&chunk, &stats.actions)?;
+                let (n, a) = (rows.len(), rows.first().map_or(0, Vec::len));
+                let flat: Vec<f32> = rows.into_iter().flatten().map(|v| v as f32).collect();
+                Tensor::from_vec(flat, (n, a), chunk.device()).map_err(ModelError::from)
+            }
+        }
+    }
+
+    fn forecast(
+        &self,
+        samples: &[BranchSample],
+        _cond: &FastWamCondition,
+        current: &Observation,
+    ) -> ModelResult<Option<Observation>> {
+        let Some(encoder) = &self.encoder else { return Ok(None) };
         let video = samples.first().ok_or("no video sample")?.tracks[0].to_dtype(DType::F32)?;
-        let decoded = self.vae.decode(&video)?;
-        let i = predicted_frame(self.frame_step.0, self.frame_step.1, decoded.dim(2)?);
+        let decoded = encoder.vae.decode(&video)?;
+        let i = predicted_frame(encoder.replan_steps, encoder.video_ratio, decoded.dim(2)?);
         let frame = decoded.narrow(2, i, 1)?.squeeze(2)?.squeeze(0)?;
-        let w = self.size.1;
+        let w = encoder.preprocess.size.1;
         Ok(Some(
             Observation::new(current.index + 1)
                 .with("primary", frame.narrow(2, 0, w)?.contiguous()?)
@@ -247,10 +482,15 @@ impl Pipeline for FastWamPipeline {
         ))
     }
 
-    /// Profile §5: primary and wrist RGB in [−1, 1] (weights = pixel counts in the profile).
+    /// Profile §5: primary and wrist RGB in [−1, 1] (weights = pixel counts in the profile); at
+    /// latent level every field as it is.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        ["primary", "wrist"]
-            .iter()
+        let names: Vec<&str> = match self.encoder {
+            Some(_) => CAMERAS.to_vec(),
+            None => real.fields().map(|(n, _)| n).collect(),
+        };
+        names
+            .into_iter()
             .map(|c| {
                 Ok(ScoreInput {
                     name: c.to_string(),
@@ -260,6 +500,40 @@ impl Pipeline for FastWamPipeline {
                 })
             })
             .collect()
+    }
+}
+
+impl Adapter for FastWamAdapter {
+    fn inputs(&self) -> &RawInputs {
+        &self.inputs
+    }
+
+    fn prompt(&self, instruction: &str) -> String {
+        format!("{PROMPT}{instruction}")
+    }
+
+    fn with_instruction(&self, _prompt: &str, text: &Tensor) -> Result<Self> {
+        Ok(self.rebuild(Some(text.clone())))
+    }
+
+    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
+        let encoder = self.encoder.as_ref().ok_or_else(|| {
+            PolicyError::Usage("fastwam: a latent-level adapter takes model-input observations".into())
+        })?;
+        let device = &self.spec.device;
+        let mut obs = Observation::new(index);
+        for camera in CAMERAS {
+            let image = encoder.preprocess.image(raw.camera(camera, &CAMERAS, encoder.preprocess.raw)?)?;
+            obs.insert(camera, image.to_chw(device)?);
+        }
+        let dims = self.model.config().proprio_dim;
+        check_state(&raw.state, dims)?;
+        let state: Vec<f32> = match &self.stats {
+            Some(stats) => stats.proprio.normalize_proprio(&raw.state).into_iter().map(|v| v as f32).collect(),
+            None => raw.state.iter().map(|v| *v as f32).collect(),
+        };
+        obs.insert("state", Tensor::from_vec(state, dims, device)?);
+        Ok(obs)
     }
 }
 
@@ -273,7 +547,7 @@ mod tests {
         assert_eq!(predicted_frame(10, 4, 9), 3);
         assert_eq!(predicted_frame(9, 4, 9), 2);
         assert_eq!(predicted_frame(11, 4, 9), 3);
-        // tiny (2 of 8 actions): 0.5 → frame 1; never past the last frame
+        // small (2 of 8 actions): 0.5 → frame 1; never past the last frame
         assert_eq!(predicted_frame(2, 4, 9), 1);
         assert_eq!(predicted_frame(100, 4, 9), 8);
     }
@@ -283,8 +557,8 @@ mod tests {
         // 224 × 448 / 16 = 14 × 28 latents (spec §6.3)
         let v = wamachine_vae::Config::wan22();
         check_geometry(&Preprocess::libero(), &v, &wamachine_fastwam::config::Config::libero().sizes).unwrap();
-        check_geometry(&Preprocess { raw: (72, 72), size: (64, 64) }, &v, &crate::tiny::fastwam_config().sizes)
-            .unwrap();
+        let small = crate::build::fastwam_config(crate::build::Size::Small);
+        check_geometry(&Preprocess { raw: (72, 72), size: (64, 64) }, &v, &small.sizes).unwrap();
         let bad = Preprocess { raw: (256, 256), size: (256, 256) };
         assert!(check_geometry(&bad, &v, &wamachine_fastwam::config::Config::libero().sizes).is_err());
     }

@@ -1,5 +1,9 @@
-//! Motus on RoboTwin 2.0: raw cameras + joint state → model inputs → actions (spec `motus.md`
-//! §3, §4.4, §7).
+//! Motus's adapter ([`MotusAdapter`]) on RoboTwin 2.0: cameras + joint state → model inputs →
+//! actions (spec `motus.md` §3, §4.4, §7). One joint branch (the coupled layer groups), a hidden
+//! state of three streams (video, action, und — Residual Rescaling gives each its own α and gate)
+//! and two tracks advanced by every joint call, exactly as the native
+//! [`wamachine_motus::MotusSolver`]: `video` `[1, C, F, H, W]` (time axis 2, flow Euler with the
+//! frame-0 reset to the observation latent) and `action` `[1, N, A]` (time axis 1).
 //!
 //! **Image** (cameras `head`, `left_wrist`, `right_wrist`): the two wrist frames resized to
 //! 160×120 (W×H) and placed side by side under the head frame (whose width must be 2 × 160),
@@ -10,33 +14,42 @@
 //!
 //! **State**: the 14 raw joint positions — Motus was trained on raw qpos, no normalization
 //! (§7 step 1); checked for length and finiteness. Actions come out as absolute joint targets,
-//! not de-normalized (§7 step 7). An optional statistics file supplies the per-dimension action
-//! range that the OR state component divides by (`action`/`actions` min/max; profile §5).
+//! not de-normalized (§7 step 7). Optional statistics supply the per-dimension action range that
+//! the OR state component divides by (`action`/`actions` min/max; profile §5).
 //!
 //! **Text / VLM**: prompt = the fixed scene prefix + the instruction; umT5 once per instruction
 //! (zero-padded to `text_len`, then `text_embedding` and every group's cross-attention K/V once
-//! per episode inside [`Motus::text_context`]); Qwen3-VL once per replan on (prompt, image).
+//! per instruction inside [`Motus::text_context`]); Qwen3-VL once per replan on (prompt, image).
 //!
 //! **ψ (OR prediction)**: the **last** decoded future frame of the final video latent (profile
 //! `predicted_frame = "last"`), mapped back to [0, 1], and the final action of the chunk as the
 //! predicted state (absolute joint targets).
+//!
+//! **Latent level** (no encoders, [`MotusAdapter::new`]): observations carry `latent`
+//! `[1, C, 1, H, W]` (`c0`), `state`, `vlm` `[1, L_u, vlm_dim]` (the VLM's last hidden state)
+//! and `image` (compared as it is by the OR score).
 
+use std::ops::Range;
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Tensor};
-use wamachine_motus::stateful::MotusPolicy;
-use wamachine_motus::Motus;
-use wamachine_qwen3vl::{text_then_image_turn, Processor, Qwen3VL, RgbImage};
-use wamachine_stateful::{BranchSample, FieldSpec, ModelError, ModelResult, Observation, ScoreInput, WamModel};
-use wamachine_text::{TextTokenizer, Umt5Encoder};
+use candle_core::{DType, Tensor};
+use wamachine_core::{Hidden, SplitDit, Stream};
+use wamachine_motus::{Condition, Frame0Reset, Motus, MotusInput, StepContext, TextContext, VlmFeatures};
+use wamachine_qwen3vl::{Processor, Qwen3VL, RgbImage};
+use wamachine_solver::{FlowConfig, FlowEuler, Solver};
+use wamachine_stateful::{
+    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
+    TrackSpec, WamModel,
+};
 use wamachine_vae::WanVae;
 
-use crate::error::{PolicyError, Result};
+use crate::adapter::{Adapter, Camera, RawInputs};
+use crate::error::{model_err, PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
-use crate::pixels::Pipeline;
-use crate::policy::{Kit, TextStage};
 use crate::stats::{check_state, DatasetStats};
+#[cfg(feature = "cuda")]
+use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Motus observation.
 pub const CAMERAS: [&str; 3] = ["head", "left_wrist", "right_wrist"];
@@ -81,179 +94,273 @@ impl Preprocess {
     }
 }
 
-/// Everything Motus needs beyond the DiT.
-pub struct MotusKit {
-    pub model: Motus,
+/// The VAE, the VLM with its processor, and the preprocessing of the pixel road.
+#[derive(Clone)]
+pub struct MotusEncoders {
     pub vae: Arc<WanVae>,
     pub vlm: Arc<Qwen3VL>,
     pub processor: Arc<Processor>,
-    pub text: TextStage<Umt5Encoder>,
     pub preprocess: Preprocess,
-    /// `(F, H, W)` of the video latent (RoboTwin: 3 × 24 × 20).
-    pub latent: (usize, usize, usize),
-    /// Per-dimension action range for the OR state component.
-    pub action_range: Option<Vec<f64>>,
-    pub forecast: bool,
-    pub device: Device,
 }
 
-impl MotusKit {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        model: Motus,
-        vae: WanVae,
-        vlm: Qwen3VL,
-        processor: Processor,
-        tokenizer: TextTokenizer,
-        encoder: Umt5Encoder,
-        preprocess: Preprocess,
-        latent_frames: usize,
-        stats: Option<&DatasetStats>,
-        device: &Device,
-    ) -> Result<Self> {
-        let cfg = model.config().clone();
-        let s = vae.config().spatial_stride();
-        let (h, w) = preprocess.size;
-        if !h.is_multiple_of(s) || !w.is_multiple_of(s) {
-            return Err(PolicyError::Usage(format!("motus: a {h}×{w} image is not a multiple of the VAE stride {s}")));
-        }
-        let action_range =
-            stats.map(|st| st.range(&["action", "actions"], cfg.action.action_dim).map(|r| r.span())).transpose()?;
-        Ok(Self {
-            model,
-            vae: Arc::new(vae),
-            vlm: Arc::new(vlm),
-            processor: Arc::new(processor),
-            text: TextStage::new(tokenizer, encoder),
-            preprocess,
-            latent: (latent_frames, h / s, w / s),
-            action_range,
-            forecast: true,
-            device: device.clone(),
-        })
-    }
-}
-
-impl Kit for MotusKit {
-    type Pipeline = MotusPipeline;
-
-    fn id(&self) -> &'static str {
-        "motus"
-    }
-
-    fn prompt(&self, instruction: &str) -> String {
-        format!("{SCENE_PREFIX}{instruction}")
-    }
-
-    fn embed(&mut self, prompt: &str) -> Result<Tensor> {
-        self.text.embed(prompt)
-    }
-
-    fn text_encodes(&self) -> usize {
-        self.text.encodes()
-    }
-
-    fn pipeline(&self, text: &Tensor, prompt: &str, predictions: bool) -> Result<MotusPipeline> {
-        let text = Arc::new(self.model.text_context(text)?);
-        let (h, w) = self.preprocess.size;
-        let ip = self.processor.image_processor();
-        let image_tokens = (h / ip.patch_size) * (w / ip.patch_size) / (ip.merge_size * ip.merge_size);
-        let vlm_tokens = self.processor.encode(&text_then_image_turn(prompt, image_tokens))?.len();
-        let mut inner = MotusPolicy::new(self.model.clone(), text, self.latent, vlm_tokens, [3, h, w]);
-        if let Some(range) = &self.action_range {
-            let r: Vec<f32> = range.iter().map(|v| *v as f32).collect();
-            inner = inner.with_action_range(Tensor::from_vec(r, range.len(), &self.device)?);
-        }
-        Ok(MotusPipeline {
-            inner,
-            vae: self.vae.clone(),
-            vlm: self.vlm.clone(),
-            processor: self.processor.clone(),
-            prompt: prompt.to_string(),
-            size: (h, w),
-            forecast: self.forecast && predictions,
-        })
-    }
-
-    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
-        let p = &self.preprocess;
-        let head = raw.camera("head", &CAMERAS, p.head)?;
-        let left = raw.camera("left_wrist", &CAMERAS, p.wrist_raw)?;
-        let right = raw.camera("right_wrist", &CAMERAS, p.wrist_raw)?;
-        let image = p.image(head, left, right)?;
-        let dims = self.model.config().action.state_dim;
-        check_state(&raw.state, dims)?;
-        let state: Vec<f32> = raw.state.iter().map(|v| *v as f32).collect();
-        Ok(Observation::new(index)
-            .with("image", image.to_chw(&self.device)?)
-            .with("state", Tensor::from_vec(state, dims, &self.device)?))
-    }
-}
-
-/// The Motus [`Pipeline`].
-pub struct MotusPipeline {
-    inner: MotusPolicy,
-    vae: Arc<WanVae>,
-    vlm: Arc<Qwen3VL>,
-    processor: Arc<Processor>,
-    prompt: String,
-    size: (usize, usize),
-    forecast: bool,
-}
-
-impl MotusPipeline {
+impl MotusEncoders {
     /// The VLM's last hidden state for (prompt, image `[3, H, W]` in [0, 1]).
-    pub fn vlm_features(&self, image: &Tensor) -> ModelResult<Tensor> {
-        let (h, w) = self.size;
+    pub fn vlm_features(&self, prompt: &str, image: &Tensor) -> ModelResult<Tensor> {
+        let (_, h, w) = image.dims3()?;
         let hwc = image.permute((1, 2, 0))?.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-        let rgb = RgbImage::from_unit_float(h, w, &hwc).map_err(crate::error::model_err)?;
-        let inputs =
-            self.processor.motus_prompt(&self.prompt, &rgb, image.device()).map_err(crate::error::model_err)?;
+        let rgb = RgbImage::from_unit_float(h, w, &hwc).map_err(model_err)?;
+        let inputs = self.processor.motus_prompt(prompt, &rgb, image.device()).map_err(model_err)?;
         Ok(self.vlm.forward(&inputs)?)
     }
 }
 
-impl Pipeline for MotusPipeline {
-    type Inner = MotusPolicy;
-    type Extra = ();
+/// Motus as a [`WamModel`] (module docs).
+pub struct MotusAdapter {
+    model: Motus,
+    encoders: Option<MotusEncoders>,
+    /// The bound instruction: its prompt and text context.
+    instruction: Option<(String, Arc<TextContext>)>,
+    flow: FlowConfig,
+    latent_frames: usize,
+    action_range: Option<Tensor>,
+    spec: ModelSpec,
+    inputs: RawInputs,
+    cuda_graphs: bool,
+    #[cfg(feature = "cuda")]
+    graphs: Option<BlockGraphs<StepContext, Condition>>,
+}
 
-    fn inner(&self) -> &MotusPolicy {
-        &self.inner
+impl MotusAdapter {
+    /// The latent-level adapter (module docs): `video` the latent size `(F, H, W)` (RoboTwin:
+    /// 3 × 24 × 20), `vlm_tokens` L_u of the VLM prompt, `image` the `[3, h, w]` size of the
+    /// image the OR score compares.
+    pub fn new(model: Motus, video: (usize, usize, usize), vlm_tokens: usize, image: [usize; 3]) -> Self {
+        let cfg = model.config().clone();
+        let (f, h, w) = video;
+        let c = cfg.video.in_dim;
+        let spec = ModelSpec {
+            id: "motus".into(),
+            branches: vec![BranchSpec {
+                name: "joint".into(),
+                streams: vec![Stream::Video, Stream::Action, Stream::Und],
+                num_layers: cfg.num_layers(),
+                num_stages: FlowConfig::motus().num_steps,
+                tracks: vec![
+                    TrackSpec::new("video", [1, c, f, h, w], 2),
+                    TrackSpec::new("action", [1, cfg.action.num_actions, cfg.action.action_dim], 1),
+                ],
+                prepare_layers: 0,
+            }],
+            observation: vec![
+                FieldSpec::new("latent", [1, c, 1, h, w]),
+                FieldSpec::new("state", [cfg.action.state_dim]),
+                FieldSpec::new("vlm", [1, vlm_tokens, cfg.und.vlm_dim]),
+                FieldSpec::new("image", image),
+            ],
+            device: model.device().clone(),
+        };
+        let inputs = RawInputs { cameras: Vec::new(), state_dim: cfg.action.state_dim, frame_max: 255.0 };
+        Self {
+            model,
+            encoders: None,
+            instruction: None,
+            flow: FlowConfig::motus(),
+            latent_frames: f,
+            action_range: None,
+            spec,
+            inputs,
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
+        }
     }
 
-    fn observation_fields(&self) -> Vec<FieldSpec> {
-        let (h, w) = self.size;
-        vec![
-            FieldSpec::new("image", [3, h, w]),
-            FieldSpec::new("state", [self.inner.model().config().action.state_dim]),
-        ]
+    /// The pixel road: the cameras through the VAE and the VLM (the image a multiple of the VAE
+    /// stride; the latent grid follows from it).
+    pub fn with_encoders(mut self, encoders: MotusEncoders) -> Result<Self> {
+        let s = encoders.vae.config().spatial_stride();
+        let (h, w) = encoders.preprocess.size;
+        if !h.is_multiple_of(s) || !w.is_multiple_of(s) {
+            return Err(PolicyError::Usage(format!("motus: a {h}×{w} image is not a multiple of the VAE stride {s}")));
+        }
+        let video = &mut self.spec.branches[0].tracks[0].shape;
+        (video[3], video[4]) = (h / s, w / s);
+        let state_dim = self.model.config().action.state_dim;
+        self.spec.observation = vec![FieldSpec::new("image", [3, h, w]), FieldSpec::new("state", [state_dim])];
+        let p = &encoders.preprocess;
+        self.inputs.cameras = vec![
+            Camera { name: CAMERAS[0].into(), size: p.head },
+            Camera { name: CAMERAS[1].into(), size: p.wrist_raw },
+            Camera { name: CAMERAS[2].into(), size: p.wrist_raw },
+        ];
+        self.encoders = Some(encoders);
+        Ok(self)
     }
 
-    fn encode(&self, observation: &Observation) -> ModelResult<(Observation, ())> {
+    /// The per-dimension action range (max − min of the dataset statistics): the OR `state`
+    /// component divides state differences by it (floored by the profile).
+    pub fn with_stats(mut self, stats: &DatasetStats) -> Result<Self> {
+        let dims = self.model.config().action.action_dim;
+        let span: Vec<f32> = stats.range(&["action", "actions"], dims)?.span().iter().map(|v| *v as f32).collect();
+        self.action_range = Some(Tensor::from_vec(span, dims, &self.spec.device)?);
+        Ok(self)
+    }
+
+    /// The per-dimension action range `[state_dim]` as a tensor.
+    pub fn with_action_range(mut self, range: Tensor) -> Self {
+        self.action_range = Some(range);
+        self
+    }
+
+    /// On a CUDA device, runs every segment of coupled groups as a CUDA graph, captured at its
+    /// first call ([`wamachine_core::graphs`]). A no-op on the CPU and in builds without the
+    /// `cuda` feature.
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+        #[cfg(feature = "cuda")]
+        {
+            self.graphs = self.cuda_graphs.then(|| BlockGraphs::new(&self.spec.device));
+        }
+        self
+    }
+
+    /// Whether the group segments run as CUDA graphs.
+    pub fn cuda_graphs(&self) -> bool {
+        self.cuda_graphs
+    }
+
+    /// The flow schedule (e.g. `FlowConfig::motus().with_precision(Bf16Linspace)`).
+    pub fn with_flow(mut self, flow: FlowConfig) -> Self {
+        self.flow = flow;
+        self.spec.branches[0].num_stages = flow.num_steps;
+        self
+    }
+
+    pub fn model(&self) -> &Motus {
+        &self.model
+    }
+
+    pub fn flow(&self) -> FlowConfig {
+        self.flow
+    }
+
+    /// The bound instruction's text context.
+    pub fn text(&self) -> Option<&Arc<TextContext>> {
+        self.instruction.as_ref().map(|(_, t)| t)
+    }
+
+    /// `c0` and the VLM features of an observation: its `latent` and `vlm`, or the encoders'
+    /// outputs for its `image`.
+    fn encode(&self, observation: &Observation, prompt: &str) -> ModelResult<(Tensor, Tensor)> {
+        if let (Ok(latent), Ok(vlm)) = (observation.get("latent"), observation.get("vlm")) {
+            return Ok((latent.clone(), vlm.clone()));
+        }
+        let enc = self.encoders.as_ref().ok_or("motus: a latent-level adapter needs `latent` and `vlm`")?;
         let image = observation.get("image")?;
-        let latent = self.vae.encode(&image.affine(2.0, -1.0)?.unsqueeze(1)?.unsqueeze(0)?)?;
-        let spec = &self.inner.spec().branches[0].tracks[0].shape;
+        let latent = enc.vae.encode(&image.affine(2.0, -1.0)?.unsqueeze(1)?.unsqueeze(0)?)?;
+        let shape = &self.spec.branches[0].tracks[0].shape;
         let (_, _, _, h, w) = latent.dims5()?;
-        if (h, w) != (spec[3], spec[4]) {
+        if (h, w) != (shape[3], shape[4]) {
             return Err(ModelError::msg(format!(
                 "motus: the VAE gave a {h}×{w} latent, the DiT expects {}×{}",
-                spec[3], spec[4]
+                shape[3], shape[4]
             )));
         }
-        let vlm = self.vlm_features(image)?;
-        let inner = Observation::new(observation.index)
-            .with("latent", latent)
-            .with("state", observation.get("state")?.clone())
-            .with("vlm", vlm);
-        Ok((inner, ()))
+        Ok((latent, enc.vlm_features(prompt, image)?))
     }
 
-    fn forecast(&self, samples: &[BranchSample], _: &(), current: &Observation) -> ModelResult<Option<Observation>> {
-        if !self.forecast {
-            return Ok(None);
+    fn rebuild(&self, instruction: Option<(String, Arc<TextContext>)>) -> Self {
+        Self {
+            model: self.model.clone(),
+            encoders: self.encoders.clone(),
+            instruction,
+            flow: self.flow,
+            latent_frames: self.latent_frames,
+            action_range: self.action_range.clone(),
+            spec: self.spec.clone(),
+            inputs: self.inputs.clone(),
+            cuda_graphs: false,
+            #[cfg(feature = "cuda")]
+            graphs: None,
         }
+        .with_cuda_graphs(self.cuda_graphs)
+    }
+}
+
+impl WamModel for MotusAdapter {
+    type Condition = Condition;
+    type StepCtx = StepContext;
+
+    fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    fn condition(&self, observation: &Observation) -> ModelResult<Condition> {
+        let (prompt, text) = self.instruction.as_ref().ok_or("motus: no instruction bound")?;
+        let (latent, vlm) = self.encode(observation, prompt)?;
+        let vlm = VlmFeatures::new(vlm)?;
+        let state = observation.get("state")?.to_dtype(DType::F32)?;
+        let state = state.reshape((1, self.model.config().action.state_dim))?;
+        Ok(self.model.condition(&vlm, text.clone(), &state, &latent, self.latent_frames)?)
+    }
+
+    fn solver(&self, _branch: usize, track: usize, cond: &Condition) -> ModelResult<Box<dyn Solver>> {
+        let s = FlowEuler::new(self.flow)?.with_finite_check(false);
+        Ok(if track == 0 {
+            Box::new(s.with_post_step(Frame0Reset::new(cond.cond_latent().clone())))
+        } else {
+            Box::new(s)
+        })
+    }
+
+    fn embed(&self, _branch: usize, input: &StepInput, cond: &Condition) -> ModelResult<(Hidden, StepContext)> {
+        let (v, a) = (&input.tracks[0], &input.tracks[1]);
+        let input = MotusInput { video: v.latent.clone(), action: a.latent.clone(), t_video: v.time, t_action: a.time };
+        Ok(self.model.embed(&input, cond)?)
+    }
+
+    fn blocks(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        layers: Range<usize>,
+        ctx: &StepContext,
+        cond: &Condition,
+    ) -> ModelResult<Hidden> {
+        #[cfg(feature = "cuda")]
+        if let Some(g) = &self.graphs {
+            return Ok(g.run(&h, layers, ctx, cond, |h, l, s, c| self.model.blocks(h, l, s, c))?);
+        }
+        Ok(self.model.blocks(h, layers, ctx, cond)?)
+    }
+
+    fn output(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        ctx: &StepContext,
+        _input: &StepInput,
+        cond: &Condition,
+    ) -> ModelResult<Vec<Tensor>> {
+        let out = self.model.output(h, ctx, cond)?;
+        Ok(vec![out.video, out.action])
+    }
+
+    /// The action chunk `[N, A]`: absolute joint-position targets, executed as they are.
+    fn readout(&self, samples: &[BranchSample], _cond: &Condition) -> ModelResult<Tensor> {
+        let branch = samples.first().ok_or("no sample")?;
+        Ok(branch.tracks[1].squeeze(0)?.to_dtype(DType::F32)?)
+    }
+
+    fn forecast(
+        &self,
+        samples: &[BranchSample],
+        _cond: &Condition,
+        current: &Observation,
+    ) -> ModelResult<Option<Observation>> {
+        let Some(enc) = &self.encoders else { return Ok(None) };
         let sample = samples.first().ok_or("no sample")?;
-        let video = self.vae.decode(&sample.tracks[0].to_dtype(DType::F32)?)?;
+        let video = enc.vae.decode(&sample.tracks[0].to_dtype(DType::F32)?)?;
         let last = video.dim(2)? - 1;
         let image = ((video.narrow(2, last, 1)?.squeeze(2)?.squeeze(0)? + 1.0)? * 0.5)?;
         let actions = sample.tracks[1].to_dtype(DType::F32)?.squeeze(0)?;
@@ -261,9 +368,51 @@ impl Pipeline for MotusPipeline {
         Ok(Some(Observation::new(current.index + 1).with("image", image).with("state", state)))
     }
 
-    /// Profile §5: image at model-input scale, state difference / action range (the adapter's).
+    /// `image` as it is; `state` with the action range as its per-dimension divisor.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        self.inner.score_inputs(predicted, real)
+        let field = |name: &str, delta: Option<Tensor>| -> ModelResult<ScoreInput> {
+            Ok(ScoreInput {
+                name: name.into(),
+                predicted: predicted.get(name)?.clone(),
+                real: real.get(name)?.clone(),
+                delta,
+            })
+        };
+        Ok(vec![field("image", None)?, field("state", self.action_range.clone())?])
+    }
+}
+
+impl Adapter for MotusAdapter {
+    fn inputs(&self) -> &RawInputs {
+        &self.inputs
+    }
+
+    fn prompt(&self, instruction: &str) -> String {
+        format!("{SCENE_PREFIX}{instruction}")
+    }
+
+    fn with_instruction(&self, prompt: &str, text: &Tensor) -> Result<Self> {
+        let context = Arc::new(self.model.text_context(text)?);
+        Ok(self.rebuild(Some((prompt.to_string(), context))))
+    }
+
+    fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
+        let enc = self
+            .encoders
+            .as_ref()
+            .ok_or_else(|| PolicyError::Usage("motus: a latent-level adapter takes model-input observations".into()))?;
+        let p = &enc.preprocess;
+        let head = raw.camera("head", &CAMERAS, p.head)?;
+        let left = raw.camera("left_wrist", &CAMERAS, p.wrist_raw)?;
+        let right = raw.camera("right_wrist", &CAMERAS, p.wrist_raw)?;
+        let image = p.image(head, left, right)?;
+        let dims = self.model.config().action.state_dim;
+        check_state(&raw.state, dims)?;
+        let state: Vec<f32> = raw.state.iter().map(|v| *v as f32).collect();
+        let device = &self.spec.device;
+        Ok(Observation::new(index)
+            .with("image", image.to_chw(device)?)
+            .with("state", Tensor::from_vec(state, dims, device)?))
     }
 }
 

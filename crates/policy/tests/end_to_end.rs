@@ -5,7 +5,8 @@
 
 mod common;
 
-use wamachine_policy::{ActionChunk, Kit, Policy, RawObservation, WamPolicy};
+use wamachine_policy::build::{self, BuildOptions, Size};
+use wamachine_policy::{Adapter, Policy, PolicyOutput, RawObservation, WamPolicy};
 use wamachine_stateful::{Mode, ReplanPath};
 
 const SEED: u64 = 17;
@@ -18,32 +19,34 @@ const REJECT_ALL: [&str; 3] = ["mechanisms.tr=false", "or.force=reject", "rr.for
 /// The accepted-prefix path on every replan (random weights never pass the natural OR gate).
 const ACCEPT: [&str; 2] = ["or.force=accept", "or.kappa_max=100"];
 
-fn episode<K: Kit>(
-    policy: &mut WamPolicy<K>,
-    obs: impl Fn(usize) -> RawObservation,
-    anticipate: bool,
-) -> Vec<ActionChunk> {
+fn episode(policy: &mut dyn Policy, obs: impl Fn(usize) -> RawObservation, anticipate: bool) -> Vec<PolicyOutput> {
     policy.reset(TASK).unwrap();
-    (0..REPLANS)
+    let chunks: Vec<PolicyOutput> = (0..REPLANS)
         .map(|t| {
             let chunk = policy.act(&obs(t)).unwrap();
             if anticipate && t + 1 < REPLANS {
-                let a = policy.anticipate().unwrap();
-                if policy.profile().mechanisms.or {
-                    assert!(a.forecast_ms > 0.0, "the prefix decodes the predicted frames");
-                }
+                policy.anticipate(None).unwrap();
             }
             chunk
         })
-        .collect()
+        .collect();
+    if anticipate && policy.profile().mechanisms.or {
+        for c in &chunks[1..] {
+            let r = &c.record;
+            assert!(r.anticipatory_forecast_ms > 0.0, "the prefix decodes the predicted frames: {r:?}");
+            assert!(r.anticipatory_encode_ms > 0.0, "and encodes the predicted observation: {r:?}");
+        }
+    }
+    chunks
 }
 
-fn check_chunks(chunks: &[ActionChunk], shape: [usize; 2]) {
+fn check_chunks(chunks: &[PolicyOutput], shape: [usize; 2]) {
     for (t, c) in chunks.iter().enumerate() {
-        assert_eq!(c.replan, t);
-        assert_eq!(c.shape, shape);
-        assert_eq!(c.values.len(), shape[0] * shape[1]);
-        assert!(c.values.iter().all(|v| v.is_finite()), "replan {t}: non-finite action");
+        let a = &c.actions;
+        assert_eq!(a.replan, t);
+        assert_eq!(a.shape, shape);
+        assert_eq!(a.values.len(), shape[0] * shape[1]);
+        assert!(a.values.iter().all(|v| v.is_finite()), "replan {t}: non-finite action");
         let o = &c.timing;
         assert!(o.encode_ms > 0.0 && o.dit_ms > 0.0 && o.decode_ms > 0.0 && o.preprocess_ms > 0.0, "{o:?}");
         let parts = o.preprocess_ms + o.encode_ms + o.dit_ms + o.decode_ms;
@@ -51,13 +54,13 @@ fn check_chunks(chunks: &[ActionChunk], shape: [usize; 2]) {
         assert_eq!(c.record.o2a_ms, Some(o.o2a_ms));
     }
     // the observations change, so do the chunks
-    assert_ne!(chunks[0].values, chunks[1].values);
+    assert_ne!(chunks[0].actions.values, chunks[1].actions.values);
 }
 
 /// Mean O2A breakdown over the replans after the first (printed with `--nocapture`).
-fn report(model: &str, mode: &str, chunks: &[ActionChunk]) {
+fn report(model: &str, mode: &str, chunks: &[PolicyOutput]) {
     let later = &chunks[1..];
-    let mean = |f: fn(&ActionChunk) -> f64| later.iter().map(f).sum::<f64>() / later.len() as f64;
+    let mean = |f: fn(&PolicyOutput) -> f64| later.iter().map(f).sum::<f64>() / later.len() as f64;
     println!(
         "{model} {mode}: O2A {:.1} ms = preprocess {:.1} + encode {:.1} + DiT {:.1} + decode {:.2} + other {:.1}; \
          layer evals {:.0}/replan",
@@ -71,14 +74,22 @@ fn report(model: &str, mode: &str, chunks: &[ActionChunk]) {
     );
 }
 
-fn values(chunks: &[ActionChunk]) -> Vec<Vec<f32>> {
-    chunks.iter().map(|c| c.values.clone()).collect()
+fn values(chunks: &[PolicyOutput]) -> Vec<Vec<f32>> {
+    chunks.iter().map(|c| c.actions.values.clone()).collect()
+}
+
+/// The small-size policy of a builder in `mode`.
+fn small<A: Adapter>(
+    build: fn(&BuildOptions) -> wamachine_policy::Result<build::Built<WamPolicy<A>>>,
+    mode: Mode,
+) -> WamPolicy<A> {
+    build(&BuildOptions::cpu(Size::Small, SEED)).unwrap().policy.with_mode(mode).unwrap()
 }
 
 /// The shared checks of one model.
-fn model<K: Kit>(
+fn model<A: Adapter>(
     id: &str,
-    build: impl Fn(Mode) -> WamPolicy<K>,
+    build: impl Fn(Mode) -> WamPolicy<A>,
     obs: impl Fn(usize) -> RawObservation + Copy,
     shape: [usize; 2],
 ) {
@@ -101,7 +112,7 @@ fn model<K: Kit>(
     assert!(a[1..].iter().all(|c| c.record.layer_evals < n[1].record.layer_evals));
     // the OR score compared the real observation with the decoded prediction
     assert!(a[1..].iter().all(|c| c.record.or_score.is_some_and(|s| s.is_finite() && s > 0.0)));
-    assert_ne!(a[1].values, n[1].values);
+    assert_ne!(a[1].actions.values, n[1].actions.values);
 
     // stateful with the profile's natural gates: the prefix is scored on the decoded prediction
     let mut natural = build(Mode::Stateful);
@@ -126,42 +137,37 @@ fn model<K: Kit>(
     assert_eq!(native.text_encodes(), 2);
     // a new episode of the same instruction draws the next episode's noise
     let again = native.act(&obs(0)).unwrap();
-    assert!(again.values.iter().all(|v| v.is_finite()));
-    assert_ne!(again.values, n[0].values);
+    assert!(again.actions.values.iter().all(|v| v.is_finite()));
+    assert_ne!(again.actions.values, n[0].actions.values);
 }
 
 #[test]
 fn cosmos_end_to_end() {
-    model("cosmos", |m| wamachine_policy::tiny::cosmos(SEED, m).unwrap(), common::cosmos_obs, [16, 7]);
+    model("cosmos", |m| small(build::cosmos, m), common::cosmos_obs, [16, 7]);
 }
 
 #[test]
 fn fastwam_end_to_end() {
-    model("fastwam", |m| wamachine_policy::tiny::fastwam(SEED, m).unwrap(), common::fastwam_obs, [8, 7]);
+    model("fastwam", |m| small(build::fastwam, m), common::fastwam_obs, [8, 7]);
     // executable actions: the gripper is binarized to −1 / +1 (0 only for an exact 0)
-    let mut p = wamachine_policy::tiny::fastwam(SEED, Mode::Native).unwrap();
+    let mut p = small(build::fastwam, Mode::Native);
     p.reset(TASK).unwrap();
-    let c = p.act(&common::fastwam_obs(0)).unwrap();
+    let c = p.act(&common::fastwam_obs(0)).unwrap().actions;
     assert!((0..8).all(|i| [-1.0, 0.0, 1.0].contains(&c.row(i)[6])), "{:?}", c.values);
 }
 
 #[test]
 fn motus_end_to_end() {
-    model("motus", |m| wamachine_policy::tiny::motus(SEED, m).unwrap(), common::motus_obs, [16, 14]);
+    model("motus", |m| small(build::motus, m), common::motus_obs, [16, 14]);
 }
 
 /// The prefix on a worker thread while the actions "execute": the same computations in the same
-/// order, so the same actions; the next `act` joins it and reports what it did.
+/// order, so the same actions; the next `act` joins it.
 #[test]
 fn concurrent_prefix_gives_the_same_actions() {
     use wamachine_policy::Execution;
-    let build = |execution| {
-        wamachine_policy::tiny::fastwam(SEED, Mode::Stateful)
-            .unwrap()
-            .with_overrides(&ACCEPT)
-            .unwrap()
-            .with_execution(execution)
-    };
+    let build =
+        |execution| small(build::fastwam, Mode::Stateful).with_overrides(&ACCEPT).unwrap().with_execution(execution);
     let mut sync = build(Execution::Synchronous);
     let s = episode(&mut sync, common::fastwam_obs, true);
     let mut conc = build(Execution::Concurrent);
@@ -170,17 +176,17 @@ fn concurrent_prefix_gives_the_same_actions() {
     for t in 0..REPLANS {
         let chunk = conc.act(&common::fastwam_obs(t)).unwrap();
         if t > 0 {
-            let a = conc.last_anticipation().unwrap();
-            assert!(a.forecast_ms > 0.0 && a.wall_ms >= a.forecast_ms, "{a:?}");
+            assert!(chunk.record.anticipatory_forecast_ms > 0.0, "{:?}", chunk.record);
             assert_eq!(chunk.record.path, ReplanPath::AcceptedPrefix);
         }
         c.push(chunk);
-        // returns at once; the engine is on the worker until the next act
-        assert_eq!(conc.anticipate().unwrap(), Default::default());
+        // returns at once; the engine is on the worker until the episode ends
+        conc.anticipate(None).unwrap();
         assert!(conc.engine().is_none());
     }
     assert_eq!(values(&c), values(&s));
-    let (records, _) = conc.finish().unwrap().unwrap();
-    assert_eq!(records.len(), REPLANS);
-    assert!(records.last().unwrap().unconsumed_prefix, "the last prefix was never used");
+    let report = conc.finish(None).unwrap().unwrap();
+    assert_eq!(report.records.len(), REPLANS);
+    assert!(report.records.last().unwrap().unconsumed_prefix, "the last prefix was never used");
+    assert!(conc.engine().is_some());
 }

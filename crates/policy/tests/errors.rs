@@ -4,8 +4,11 @@
 mod common;
 
 use serde_json::json;
-use wamachine_policy::{tiny, DatasetStats, Image, Policy, PolicyError, RawObservation};
-use wamachine_stateful::Mode;
+use wamachine_core::checkpoint::RandomBackend;
+use wamachine_cosmos::{CosmosDit, Denoiser};
+use wamachine_fastwam::FastWam;
+use wamachine_policy::build::{self, BuildOptions, Size};
+use wamachine_policy::{CosmosAdapter, DatasetStats, FastWamAdapter, Image, Policy, PolicyError, RawObservation};
 
 fn message(r: Result<impl std::fmt::Debug, PolicyError>) -> String {
     r.expect_err("must fail").to_string()
@@ -13,7 +16,7 @@ fn message(r: Result<impl std::fmt::Debug, PolicyError>) -> String {
 
 #[test]
 fn cosmos_observation_errors_name_camera_and_state() {
-    let mut p = tiny::cosmos(3, Mode::Native).unwrap();
+    let mut p = build::cosmos(&BuildOptions::cpu(Size::Small, 3)).unwrap().policy;
     let e = message(p.act(&common::cosmos_obs(0)));
     assert!(e.contains("act before reset"), "{e}");
     p.reset("pick up the black bowl").unwrap();
@@ -43,8 +46,22 @@ fn cosmos_observation_errors_name_camera_and_state() {
     assert!(e.contains("8 values") && e.contains("expects 9"), "{e}");
 
     // nothing above reached the engine: the next good observation is replan 0
-    let c = p.act(&good).unwrap();
+    let c = p.act(&good).unwrap().actions;
     assert_eq!((c.replan, c.shape.clone()), (0, vec![16, 7]));
+}
+
+fn cosmos_adapter() -> CosmosAdapter {
+    let cfg = build::cosmos_config(Size::Small);
+    let dit =
+        CosmosDit::new(&cfg, RandomBackend::new(1).var_builder(candle_core::DType::F32, &candle_core::Device::Cpu));
+    CosmosAdapter::new(Denoiser::new(dit.unwrap()), [3, 32, 32])
+}
+
+fn fastwam_adapter() -> FastWamAdapter {
+    let cfg = build::fastwam_config(Size::Small);
+    let model =
+        FastWam::new(&cfg, RandomBackend::new(1).var_builder(candle_core::DType::F32, &candle_core::Device::Cpu));
+    FastWamAdapter::new(model.unwrap(), [3, 64, 64])
 }
 
 #[test]
@@ -53,20 +70,20 @@ fn missing_or_bad_statistics_are_named() {
         "libero_dataset_statistics.json",
         json!({"proprio_min": vec![0.0; 9], "proprio_max": vec![1.0; 9]}),
     );
-    let e = message(tiny::cosmos_kit(1, &s).map(|_| ()));
+    let e = message(cosmos_adapter().with_stats(&s).map(|_| ()));
     assert!(e.contains("libero_dataset_statistics.json") && e.contains("actions_min"), "{e}");
 
     let s = DatasetStats::from_value(
         "stats.json",
         json!({"proprio_min": vec![0.0; 9], "proprio_max": vec![1.0; 8], "actions_min": vec![0.0; 7], "actions_max": vec![1.0; 7]}),
     );
-    let e = message(tiny::cosmos_kit(1, &s).map(|_| ()));
+    let e = message(cosmos_adapter().with_stats(&s).map(|_| ()));
     assert!(e.contains("9 / 8 entries") && e.contains("9 dimensions"), "{e}");
 
     // Fast-WAM: the proprio range is there, the action range is not
     let s =
         DatasetStats::from_value("fastwam_stats.json", json!({"proprio": {"min": vec![0.0; 8], "max": vec![1.0; 8]}}));
-    let e = message(tiny::fastwam_kit(1, &s).map(|_| ()));
+    let e = message(fastwam_adapter().with_stats(&s).map(|_| ()));
     assert!(e.contains("fastwam_stats.json") && e.contains("missing field") && e.contains("action"), "{e}");
     let e = message(DatasetStats::from_file("/nonexistent/libero_dataset_statistics.json"));
     assert!(e.contains("cannot read"), "{e}");
@@ -74,7 +91,7 @@ fn missing_or_bad_statistics_are_named() {
 
 #[test]
 fn fastwam_and_motus_observation_errors() {
-    let mut f = tiny::fastwam(3, Mode::Native).unwrap();
+    let mut f = build::fastwam(&BuildOptions::cpu(Size::Small, 3)).unwrap().policy;
     f.reset("pick up the black bowl").unwrap();
     let mut inf = common::fastwam_obs(0);
     inf.state[0] = f64::INFINITY;
@@ -83,7 +100,7 @@ fn fastwam_and_motus_observation_errors() {
     let e = message(f.act(&common::fastwam_obs(0).with_camera("wrist", common::frame(64, 72, 0, 0))));
     assert!(e.contains("camera `wrist`") && e.contains("64×72"), "{e}");
 
-    let mut m = tiny::motus(3, Mode::Native).unwrap();
+    let mut m = build::motus(&BuildOptions::cpu(Size::Small, 3)).unwrap().policy;
     m.reset("stack the cups").unwrap();
     let e = message(m.act(&common::motus_obs(0).with_camera("head", common::frame(24, 30, 0, 0))));
     assert!(e.contains("camera `head`") && e.contains("24×30"), "{e}");

@@ -2,7 +2,7 @@
 //! `cargo run --release -p wamachine-sim --example baselines -- [EPISODES]`
 //! (`SIM_CONFIG='{"hold_steps": 8}'` overrides fields of [`TaskConfig::reacher`]).
 
-use wamachine_sim::{evaluate, EpisodeSpec, Expert, OpenLoop, RandomPolicy, Split, TaskConfig};
+use wamachine_sim::{evaluate, EpisodeSpec, Expert, OpenLoop, RandomController, Split, TaskConfig};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n: u64 = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(1000);
@@ -20,11 +20,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for eval in [
         evaluate(&cfg, &specs, &mut Expert::default())?,
         evaluate(&cfg, &specs, &mut OpenLoop::new(Expert::default()))?,
-        evaluate(&cfg, &specs, &mut RandomPolicy::default())?,
+        evaluate(&cfg, &specs, &mut RandomController::default())?,
     ] {
         println!(
             "{:<20} success {:>6.1}% ({}/{}), mean steps to success {:.1}, mean replans {:.2}",
-            eval.policy,
+            eval.controller,
             100.0 * eval.success_rate,
             eval.successes,
             eval.episodes,

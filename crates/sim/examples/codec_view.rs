@@ -1,10 +1,11 @@
 //! Writes a PNG comparing observations with their tiny-model latent reconstructions (top:
 //! cameras, bottom: decoded codes): `cargo run -p wamachine-sim --example codec_view -- OUT.png`.
 
+use wamachine_policy::dct::{DctCodec, LatentStats};
+use wamachine_policy::Image;
 use wamachine_sim::render::encode_png;
-use wamachine_sim::tiny::latent::{LatentCodec, LatentStats};
 use wamachine_sim::tiny::TinySpec;
-use wamachine_sim::{EpisodeSpec, Image, Split, TaskConfig, World};
+use wamachine_sim::{EpisodeSpec, Frame, Split, TaskConfig, World};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::env::args().nth(1).ok_or("usage: codec_view OUT.png")?;
@@ -14,16 +15,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let obs: Vec<_> = (0..4)
         .map(|i| World::new(&task, EpisodeSpec::of(Split::Heldout, i)).map(|w| w.observe()))
         .collect::<Result<_, _>>()?;
-    let images: Vec<&Image> = obs.iter().flat_map(|o| [&o.image, &o.wrist]).collect();
-    let codec = LatentCodec::new(
-        &cfg,
-        &spec,
-        task.image_size,
-        LatentStats::fit(&spec, task.image_size, images.iter().copied()),
-    );
-    let decoded: Vec<Image> = images.iter().map(|i| codec.decode_image(&codec.encode_image(i))).collect();
-    let (w, h, top) = Image::hstack(&images, 2);
-    let (_, _, bottom) = Image::hstack(&decoded.iter().collect::<Vec<_>>(), 2);
+    let frames: Vec<&Frame> = obs.iter().flat_map(|o| [&o.image, &o.wrist]).collect();
+    let images: Vec<Image> = frames.iter().map(|f| f.to_image()).collect();
+    let stats = LatentStats::fit(spec.block, spec.dct_max_order, task.image_size, &images);
+    let codec = DctCodec::new(&cfg, spec.block, spec.dct_max_order, task.image_size, stats)?;
+    let decoded: Vec<Frame> =
+        images.iter().map(|i| Frame::from_image(&codec.decode_image(&codec.encode_image(i)))).collect();
+    let (w, h, top) = Frame::hstack(&frames, 2);
+    let (_, _, bottom) = Frame::hstack(&decoded.iter().collect::<Vec<_>>(), 2);
     let mut rgb = top;
     rgb.extend(std::iter::repeat_n(255u8, 3 * w * 2));
     rgb.extend(bottom);

@@ -2,7 +2,7 @@
 //! one column per chunk): `cargo run -p wamachine-sim --example filmstrip -- OUT.png [INDEX]`.
 
 use wamachine_sim::render::encode_png;
-use wamachine_sim::{EpisodeSpec, Expert, Image, Split, TaskConfig, World};
+use wamachine_sim::{EpisodeSpec, Expert, Frame, Split, TaskConfig, World};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::env::args().nth(1).ok_or("usage: filmstrip OUT.png [INDEX]")?;
@@ -26,8 +26,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
     }
-    let (w, h, top) = Image::hstack(&primary.iter().collect::<Vec<_>>(), 2);
-    let (_, _, bottom) = Image::hstack(&wrist.iter().collect::<Vec<_>>(), 2);
+    let (w, h, top) = Frame::hstack(&primary.iter().collect::<Vec<_>>(), 2);
+    let (_, _, bottom) = Frame::hstack(&wrist.iter().collect::<Vec<_>>(), 2);
     let mut rgb = top;
     rgb.extend(std::iter::repeat_n(255u8, 3 * w * 2));
     rgb.extend(bottom);

@@ -3,8 +3,8 @@
 //! (future image, future proprio) and the value of that future state.
 
 use crate::config::TaskConfig;
-use crate::policy::{EpisodeOutcome, Policy, SimError};
-use crate::world::{Action, EpisodeSpec, Observation, World};
+use crate::controller::{Controller, EpisodeOutcome, SimError};
+use crate::world::{Action, EpisodeSpec, TaskObservation, World};
 
 /// One training sample: what the policy saw, what it did for a whole chunk, and what followed.
 #[derive(Clone, Debug)]
@@ -12,11 +12,11 @@ pub struct Sample {
     pub spec: EpisodeSpec,
     /// Control step of `observation`.
     pub step: usize,
-    pub observation: Observation,
+    pub observation: TaskObservation,
     /// The chunk (exactly `chunk` actions).
     pub actions: Vec<Action>,
     /// The observation after all `chunk` actions were executed.
-    pub future: Observation,
+    pub future: TaskObservation,
     /// Value of the future state in [0, 1]: `γ^(steps from the future state to success)` for
     /// a successful episode (1 once it has succeeded), 0 for a failed one.
     pub value: f32,
@@ -38,10 +38,10 @@ impl Default for DemoConfig {
 }
 
 /// Rolls out `policy` on one episode and records one [`Sample`] per chunk. Unlike
-/// [`crate::run_episode`] every chunk is executed to its end (the future observation is
+/// [`crate::rollout`] every chunk is executed to its end (the future observation is
 /// always `chunk` steps ahead); the episode stops at the first chunk boundary at or after
 /// success or the step limit.
-pub fn demonstrate<P: Policy + ?Sized>(
+pub fn demonstrate<P: Controller + ?Sized>(
     cfg: &TaskConfig,
     demo: &DemoConfig,
     spec: EpisodeSpec,
@@ -49,14 +49,17 @@ pub fn demonstrate<P: Policy + ?Sized>(
 ) -> Result<(Vec<Sample>, EpisodeOutcome), SimError> {
     let mut world = World::new(cfg, spec)?;
     policy.reset(&spec);
-    let mut pending: Vec<(usize, Observation, Vec<Action>, Observation)> = Vec::new();
+    let mut pending: Vec<(usize, TaskObservation, Vec<Action>, TaskObservation)> = Vec::new();
     while !world.done() {
         let obs = world.observe();
         let step = world.step_index();
-        let mut chunk =
-            policy.act(&obs, &world).map_err(|source| SimError::Policy { policy: policy.name(), step, source })?;
+        let mut chunk = policy.act(&obs, &world).map_err(|source| SimError::Controller {
+            controller: policy.name(),
+            step,
+            source,
+        })?;
         if chunk.is_empty() {
-            return Err(SimError::EmptyChunk { policy: policy.name(), step });
+            return Err(SimError::EmptyChunk { controller: policy.name(), step });
         }
         // A short chunk is padded with its last action (the world executes what it records).
         let last = *chunk.last().expect("non-empty");
@@ -90,7 +93,7 @@ pub fn demonstrate<P: Policy + ?Sized>(
 }
 
 /// Demonstrations of `policy` on every episode of `specs`, concatenated, with the outcomes.
-pub fn demonstrations<P: Policy + ?Sized>(
+pub fn demonstrations<P: Controller + ?Sized>(
     cfg: &TaskConfig,
     demo: &DemoConfig,
     specs: &[EpisodeSpec],

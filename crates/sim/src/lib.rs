@@ -20,31 +20,34 @@
 //! meets the same world on the same seed.
 //!
 //! - [`world`]: goals, seeds and splits, the world state, dynamics and observations;
-//! - [`render`]: the anti-aliased renderer and [`Image`];
-//! - [`policy`]: the [`Expert`], the [`RandomPolicy`] and [`OpenLoop`] baselines, and the
-//!   closed-loop rollout ([`run_episode`], [`evaluate`]);
-//! - [`source`]: the task as the stateful runtime's `ObservationSource` ([`SimSource`]);
+//! - [`render`]: the anti-aliased renderer and [`Frame`];
+//! - [`controller`]: the [`Expert`], the [`RandomController`] and [`OpenLoop`] baselines, a road
+//!   policy as a controller, and the closed-loop rollout of a controller ([`rollout`],
+//!   [`evaluate`]);
+//! - [`env`]: the task as the road's `Environment` ([`SimEnv`]): raw frames and state in,
+//!   action chunks out;
 //! - [`demo`]: demonstrations in the Cosmos training layout (observation, action chunk,
 //!   future observation, value);
-//! - [`tiny`]: the tiny Cosmos-Policy-architecture model trained on the task (latents,
-//!   training, the trained policy).
+//! - [`tiny`]: the tiny Cosmos-Policy-architecture model trained on the task (training, the
+//!   model folder as a road policy, evaluation per mode).
 
 pub mod config;
+pub mod controller;
 pub mod demo;
-pub mod policy;
+pub mod env;
 pub mod render;
-pub mod source;
 pub mod tiny;
 pub mod world;
 
 pub use config::{ConfigError, Range, TaskConfig};
-pub use demo::{demonstrate, demonstrations, DemoConfig, Sample};
-pub use policy::{
-    evaluate, run_episode, EpisodeOutcome, Evaluation, Expert, OpenLoop, Policy, PolicyError, RandomPolicy, SimError,
+pub use controller::{
+    evaluate, rollout, Controller, ControllerError, EpisodeOutcome, Evaluation, Expert, OpenLoop, PolicyController,
+    RandomController, SimError,
 };
-pub use render::{render, Disk, Image, View};
-pub use source::SimSource;
+pub use demo::{demonstrate, demonstrations, DemoConfig, Sample};
+pub use env::{raw_observation, SimEnv};
+pub use render::{render, Disk, Frame, View};
 pub use world::{
-    Action, EpisodeSpec, Goal, Observation, Split, StepOutcome, World, ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS,
+    Action, EpisodeSpec, Goal, Split, StepOutcome, TaskObservation, World, ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS,
     NUM_GOALS, PROPRIO_DIM,
 };

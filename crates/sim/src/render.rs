@@ -3,18 +3,20 @@
 
 use std::path::Path;
 
+use wamachine_policy::Image;
+
 /// Background colour of the arena.
 pub const BACKGROUND: [f32; 3] = [0.10, 0.10, 0.12];
 
-/// An RGB image, channel-major (`[3, size, size]`), values in [0, 1]. Row 0 is the top of the
+/// A rendered RGB frame, channel-major (`[3, size, size]`), values in [0, 1]. Row 0 is the top of the
 /// arena (y = +1), column 0 its left edge (x = −1).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Image {
+pub struct Frame {
     size: usize,
     data: Vec<f32>,
 }
 
-impl Image {
+impl Frame {
     /// An image filled with one colour.
     pub fn filled(size: usize, color: [f32; 3]) -> Self {
         let mut data = Vec::with_capacity(3 * size * size);
@@ -46,13 +48,26 @@ impl Image {
         self.data[(channel * self.size + row) * self.size + col]
     }
 
+    /// The frame of a square RGB camera image `[size, size, 3]`.
+    pub fn from_image(image: &Image) -> Self {
+        let (s, d) = (image.height(), image.data());
+        Self { size: s, data: (0..3 * s * s).map(|i| d[(i % (s * s)) * 3 + i / (s * s)]).collect() }
+    }
+
+    /// The frame as the road's camera image `[size, size, 3]` (values in [0, 1] as rendered).
+    pub fn to_image(&self) -> Image {
+        let n = self.size * self.size;
+        let hwc = (0..3 * n).map(|i| self.data[(i % 3) * n + i / 3]).collect();
+        Image::new(self.size, self.size, 3, hwc).expect("3·size² values")
+    }
+
     /// 8-bit values (`round(255·v)`), channel-major.
     pub fn to_u8(&self) -> Vec<u8> {
         self.data.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect()
     }
 
     /// Root-mean-square difference to another image of the same size, in [0, 1] units.
-    pub fn rmse(&self, other: &Image) -> f32 {
+    pub fn rmse(&self, other: &Frame) -> f32 {
         assert_eq!(self.size, other.size, "rmse of images of different sizes");
         let s: f64 = self.data.iter().zip(&other.data).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
         (s / self.data.len() as f64).sqrt() as f32
@@ -81,7 +96,7 @@ impl Image {
     }
 
     /// Images side by side, separated by `gap` background-coloured columns (all the same size).
-    pub fn hstack(images: &[&Image], gap: usize) -> (usize, usize, Vec<u8>) {
+    pub fn hstack(images: &[&Frame], gap: usize) -> (usize, usize, Vec<u8>) {
         let size = images.first().map_or(0, |i| i.size);
         let width = images.len() * size + images.len().saturating_sub(1) * gap;
         let mut rgb = vec![255u8; 3 * width * size];
@@ -177,13 +192,13 @@ pub const OUTSIDE: [f32; 3] = [0.45, 0.38, 0.30];
 /// Each disk covers a pixel with `clamp((r − d)/px + ½, 0, 1)·alpha`, `d` = distance from the
 /// pixel centre, `px` = pixel width: a one-pixel linear edge. The region outside the arena is
 /// drawn in [`OUTSIDE`] with the same one-pixel edge.
-pub fn render(size: usize, view: View, disks: &[Disk]) -> Image {
-    let mut img = Image::filled(size, BACKGROUND);
+pub fn render(size: usize, view: View, disks: &[Disk]) -> Frame {
+    let mut img = Frame::filled(size, BACKGROUND);
     let px = 2.0 * view.half_width / size as f64;
     let plane = size * size;
     let x_of = |c: usize| view.center[0] - view.half_width + (c as f64 + 0.5) * px;
     let y_of = |r: usize| view.center[1] + view.half_width - (r as f64 + 0.5) * px;
-    let blend = |img: &mut Image, r: usize, c: usize, color: &[f32; 3], cover: f32| {
+    let blend = |img: &mut Frame, r: usize, c: usize, color: &[f32; 3], cover: f32| {
         for (ch, &col) in color.iter().enumerate() {
             let v = &mut img.data[ch * plane + r * size + c];
             *v = cover * col + (1.0 - cover) * *v;
@@ -263,7 +278,7 @@ mod tests {
         assert_eq!(img.pixel(2, 16, 31), OUTSIDE[2]);
         assert_eq!(img.pixel(2, 16, 0), BACKGROUND[2]);
         // Zoomed 2×: the disk covers about 4× the pixels of the arena view.
-        let count = |img: &Image| img.data()[..1024].iter().filter(|&&v| v > 0.5).count() as f64;
+        let count = |img: &Frame| img.data()[..1024].iter().filter(|&&v| v > 0.5).count() as f64;
         let ratio = count(&img) / count(&render(32, View::ARENA, &[red([0.6, 0.0])]));
         assert!((ratio - 4.0).abs() < 0.6, "{ratio}");
     }

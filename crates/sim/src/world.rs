@@ -20,7 +20,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, TaskConfig};
-use crate::render::{render, Disk, Image, View};
+use crate::render::{render, Disk, Frame, View};
 
 /// Number of goals the instruction selects among (one coloured target each).
 pub const NUM_GOALS: usize = 3;
@@ -141,13 +141,13 @@ pub(crate) fn mix(mut z: u64) -> u64 {
 
 /// What a policy observes at the start of a chunk.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Observation {
+pub struct TaskObservation {
     /// Control step the observation was taken at (0 = episode start).
     pub step: usize,
     /// The third-person camera (whole arena), RGB.
-    pub image: Image,
+    pub image: Frame,
     /// The agent-centred camera, RGB.
-    pub wrist: Image,
+    pub wrist: Frame,
     /// Agent position (x, y) in [−1, 1] and velocity / v_max in [−1, 1].
     pub proprio: [f32; PROPRIO_DIM],
     /// The instruction.
@@ -349,7 +349,7 @@ impl World {
 
     /// The third-person ("primary") camera: the whole arena, the three targets, then the
     /// agent on top.
-    pub fn render_primary(&self) -> Image {
+    pub fn render_primary(&self) -> Frame {
         let mut disks = self.target_disks();
         disks.push(Disk {
             center: self.agent.pos,
@@ -362,14 +362,14 @@ impl World {
 
     /// The agent-centred ("wrist") camera: a window of half-width `wrist_half_width` that
     /// moves with the agent (the agent itself, always at the centre, is not drawn).
-    pub fn render_wrist(&self) -> Image {
+    pub fn render_wrist(&self) -> Frame {
         let view = View { center: self.agent.pos, half_width: self.cfg.wrist_half_width };
         render(self.cfg.image_size, view, &self.target_disks())
     }
 
     /// The observation at the current step.
-    pub fn observe(&self) -> Observation {
-        Observation {
+    pub fn observe(&self) -> TaskObservation {
+        TaskObservation {
             step: self.step,
             image: self.render_primary(),
             wrist: self.render_wrist(),

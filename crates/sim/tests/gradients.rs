@@ -6,9 +6,9 @@ use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use wamachine_policy::dct::{DctCodec, LatentStats};
 use wamachine_sim::demo::{demonstrate, DemoConfig};
-use wamachine_sim::tiny::latent::{LatentCodec, LatentStats};
-use wamachine_sim::tiny::train::Trainable;
+use wamachine_sim::tiny::train::{batch, training_target, Trainable};
 use wamachine_sim::tiny::TinySpec;
 use wamachine_sim::{EpisodeSpec, Expert, Split, TaskConfig, CONTEXT_DIM, CONTEXT_TOKENS};
 
@@ -38,12 +38,13 @@ fn backprop_matches_finite_differences() {
         v.set(&Tensor::from_vec(vals, v.dims(), &dev).unwrap()).unwrap();
     }
     // A batch of two real demonstration samples.
-    let codec = LatentCodec::new(&cfg, &tiny, task.image_size, LatentStats::identity(cfg.in_channels));
+    let stats = LatentStats::identity(cfg.in_channels);
+    let codec = DctCodec::new(&cfg, tiny.block, tiny.dct_max_order, task.image_size, stats).unwrap();
     let (samples, _) =
         demonstrate(&task, &DemoConfig::default(), EpisodeSpec::of(Split::Train, 3), &mut Expert::default()).unwrap();
     let picked = [&samples[0], &samples[1]];
-    let bufs: Vec<Vec<f32>> = picked.iter().map(|s| codec.training_target(s)).collect();
-    let x0 = codec.batch(&bufs.iter().map(|b| b.as_slice()).collect::<Vec<_>>(), &dev).unwrap();
+    let bufs: Vec<Vec<f32>> = picked.iter().map(|s| training_target(&codec, s)).collect();
+    let x0 = batch(&codec, &bufs.iter().map(|b| b.as_slice()).collect::<Vec<_>>(), &dev).unwrap();
     let text: Vec<f32> = picked.iter().flat_map(|s| s.observation.goal.context_tokens()).collect();
     let text = Tensor::from_vec(text, (2, CONTEXT_TOKENS, CONTEXT_DIM), &dev).unwrap();
     let sigma = [5.0, 30.0];

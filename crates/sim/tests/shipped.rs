@@ -3,9 +3,10 @@
 //! still imitate the expert on held-out observations, and it still solves held-out episodes.
 
 use candle_core::Device;
-use wamachine_sim::tiny::policy::ModelFile;
-use wamachine_sim::tiny::{read_train_log, TinyPolicy, TinySpec, TrainConfig, SHIPPED_STAGES};
-use wamachine_sim::{demonstrate, evaluate, DemoConfig, EpisodeSpec, Expert, Split, TaskConfig};
+use wamachine_policy::{run_episode, Mode, Policy};
+use wamachine_sim::tiny::{read_train_log, ModelFile, TinyModel, TinySpec, TrainConfig, SHIPPED_STAGES};
+use wamachine_sim::{demonstrate, raw_observation, DemoConfig, EpisodeSpec, Expert, SimEnv, Split, TaskConfig};
+use wamachine_stateful::Profile;
 
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny");
 
@@ -49,21 +50,27 @@ fn shipped_checkpoint_is_the_documented_recipe() {
     assert!(a1 < a0, "the continued stages lowered the action error: {a0} -> {a1}");
 }
 
+/// The shipped model on the road, native (5 calls × 8 blocks per replan, noise seed 195).
+fn native_policy() -> (impl Policy, ModelFile) {
+    let model = TinyModel::load(DIR.as_ref(), &Device::Cpu).unwrap();
+    let profile = Profile::from_file(format!("{DIR}/tiny.toml")).unwrap().with_mode(Mode::Native);
+    (model.policy(profile, 195).unwrap(), model.file().clone())
+}
+
 #[test]
 fn shipped_checkpoint_imitates_the_expert_on_held_out_observations() {
-    let (policy, file) = TinyPolicy::load(DIR.as_ref(), &Device::Cpu).unwrap();
+    let (mut policy, file) = native_policy();
     let (mut se, mut s0, mut n) = (0f64, 0f64, 0usize);
     for (k, spec) in EpisodeSpec::range(Split::Heldout, 500, IMITATION_EPISODES).into_iter().enumerate() {
         let (samples, _) = demonstrate(&file.task, &DemoConfig::default(), spec, &mut Expert::default()).unwrap();
-        for (r, sample) in samples.iter().enumerate() {
-            let eps = policy.noise(spec.seed, r as u64).unwrap();
-            let got = policy.codec().actions(&policy.sample(&sample.observation, &eps).unwrap()).unwrap();
-            for (a, b) in got.iter().zip(&sample.actions) {
-                for i in 0..2 {
-                    se += (a[i] as f64 - b[i] as f64).powi(2);
-                    s0 += (b[i] as f64).powi(2);
-                    n += 1;
-                }
+        policy.begin(spec.goal.instruction(), k as u64).unwrap();
+        for sample in &samples {
+            let got = policy.act(&raw_observation(&sample.observation)).unwrap().actions.values;
+            // the world executes the actions clipped to [−1, 1]
+            for (a, b) in got.iter().zip(sample.actions.iter().flatten()) {
+                se += (a.clamp(-1.0, 1.0) as f64 - *b as f64).powi(2);
+                s0 += (*b as f64).powi(2);
+                n += 1;
             }
         }
         assert!(n > 0, "episode {k} has samples");
@@ -76,9 +83,12 @@ fn shipped_checkpoint_imitates_the_expert_on_held_out_observations() {
 
 #[test]
 fn shipped_checkpoint_solves_held_out_episodes() {
-    let specs = EpisodeSpec::range(Split::Heldout, 0, EPISODES);
-    let (policy, file) = TinyPolicy::load(DIR.as_ref(), &Device::Cpu).unwrap();
-    let native = evaluate(&file.task, &specs, &mut { policy }).unwrap();
-    println!("native {}/{EPISODES}", native.successes);
-    assert!(native.successes >= MIN_SUCCESSES, "native {}/{EPISODES} < {MIN_SUCCESSES}", native.successes);
+    let (mut policy, file) = native_policy();
+    let mut env = SimEnv::new(file.task.clone(), Split::Heldout, 0);
+    for episode in 0..EPISODES {
+        run_episode(&mut policy, &mut env, episode, usize::MAX, &mut |_| ()).unwrap();
+    }
+    let successes = env.outcomes().iter().filter(|o| o.success).count();
+    println!("native {successes}/{EPISODES}");
+    assert!(successes >= MIN_SUCCESSES, "native {successes}/{EPISODES} < {MIN_SUCCESSES}");
 }

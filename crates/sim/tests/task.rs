@@ -2,8 +2,8 @@
 //! solves it, the baselines do not, and demonstrations have the Cosmos training shape.
 
 use wamachine_sim::{
-    demonstrate, evaluate, DemoConfig, EpisodeSpec, Expert, Goal, Observation, OpenLoop, Policy, RandomPolicy, Split,
-    TaskConfig, World, NUM_GOALS,
+    demonstrate, evaluate, Controller, DemoConfig, EpisodeSpec, Expert, Goal, OpenLoop, RandomController, Split,
+    TaskConfig, TaskObservation, World, NUM_GOALS,
 };
 
 /// Held-out episodes the success-rate checks run on.
@@ -19,7 +19,7 @@ fn scripted(step: usize) -> [f32; 2] {
     [a.cos() * 0.8, a.sin() * 0.8]
 }
 
-fn trace(spec: EpisodeSpec, steps: usize, action: impl Fn(usize) -> [f32; 2]) -> Vec<(Observation, Vec<[f64; 2]>)> {
+fn trace(spec: EpisodeSpec, steps: usize, action: impl Fn(usize) -> [f32; 2]) -> Vec<(TaskObservation, Vec<[f64; 2]>)> {
     let mut w = World::new(&cfg(), spec).unwrap();
     (0..steps)
         .map(|t| {
@@ -98,7 +98,7 @@ fn observations_are_continuous() {
                 .map(|m| tau * c.target_radius / px_w * (m[0] - da[0]).hypot(m[1] - da[1]) / px_w)
                 .sum::<f64>()
                 + 2.0 * size * da[0].hypot(da[1]) / px_w;
-            let l1 = |x: &wamachine_sim::Image, y: &wamachine_sim::Image, ch: usize| {
+            let l1 = |x: &wamachine_sim::Frame, y: &wamachine_sim::Frame, ch: usize| {
                 let n = x.size() * x.size();
                 x.data()[ch * n..(ch + 1) * n]
                     .iter()
@@ -122,7 +122,7 @@ fn observations_are_continuous() {
     }
     assert!(worst_agent > 0.5 * vmax, "the agent barely moved: {worst_agent}");
     // Unrelated frames (the first frames of different episodes) for scale.
-    let firsts: Vec<Observation> =
+    let firsts: Vec<TaskObservation> =
         (100..120).map(|i| World::new(&c, EpisodeSpec::of(Split::Heldout, i)).unwrap().observe()).collect();
     let (mut far_primary, mut far_wrist) = (0f64, 0f64);
     for pair in firsts.windows(2) {
@@ -156,7 +156,7 @@ fn expert_solves_the_task() {
 fn open_loop_and_random_fail() {
     let specs = EpisodeSpec::range(Split::Heldout, 0, EPISODES);
     let open = evaluate(&cfg(), &specs, &mut OpenLoop::new(Expert::default())).unwrap();
-    let random = evaluate(&cfg(), &specs, &mut RandomPolicy::default()).unwrap();
+    let random = evaluate(&cfg(), &specs, &mut RandomController::default()).unwrap();
     println!("open-loop expert: {:.1}%, random: {:.1}%", 100.0 * open.success_rate, 100.0 * random.success_rate);
     assert!(open.success_rate <= 0.30, "open-loop success {}", open.success_rate);
     assert!(random.success_rate <= 0.30, "random success {}", random.success_rate);
@@ -166,11 +166,11 @@ fn open_loop_and_random_fail() {
 fn the_instruction_matters() {
     // The expert sent to the wrong colour: reaching some target is not enough.
     struct WrongGoal(Expert);
-    impl Policy for WrongGoal {
+    impl Controller for WrongGoal {
         fn name(&self) -> String {
             "wrong-goal".into()
         }
-        fn act(&mut self, _: &Observation, w: &World) -> Result<Vec<[f32; 2]>, wamachine_sim::PolicyError> {
+        fn act(&mut self, _: &TaskObservation, w: &World) -> Result<Vec<[f32; 2]>, wamachine_sim::ControllerError> {
             let wrong = Goal::from_index((w.goal().index() + 1) % NUM_GOALS).unwrap();
             Ok(self.0.plan(w.config(), w.agent_position(), w.agent_velocity(), w.target_position(wrong)))
         }
@@ -185,11 +185,11 @@ fn open_loop_sees_only_the_first_observation() {
     // After the first call the wrapped policy must see only the belief: feeding unrelated
     // "real" observations and worlds afterwards must not change a single chunk.
     struct Recorder(Vec<Vec<[f32; 2]>>);
-    impl Policy for Recorder {
+    impl Controller for Recorder {
         fn name(&self) -> String {
             "recorder".into()
         }
-        fn act(&mut self, obs: &Observation, w: &World) -> Result<Vec<[f32; 2]>, wamachine_sim::PolicyError> {
+        fn act(&mut self, obs: &TaskObservation, w: &World) -> Result<Vec<[f32; 2]>, wamachine_sim::ControllerError> {
             let chunk =
                 Expert::default().plan(w.config(), w.agent_position(), w.agent_velocity(), w.target_position(obs.goal));
             self.0.push(chunk.clone());

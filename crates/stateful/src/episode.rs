@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use wamachine_core::device::ThreadSettings;
 
-use crate::engine::{ActionChunk, Engine};
+use crate::engine::{ActionChunk, Engine, ReplanOutput};
 use crate::error::{EngineError, Result};
 use crate::machine::TraceEvent;
 use crate::metrics::{EpisodeReport, ReplanRecord};
@@ -108,7 +108,7 @@ struct Finished<M: WamModel> {
 }
 
 impl<M: WamModel> Core<M> {
-    fn replan(&mut self, observation: &Observation) -> Result<ActionChunk> {
+    fn replan(&mut self, observation: &Observation) -> Result<ReplanOutput> {
         if let Some(e) = self.deferred.take() {
             return Err(e);
         }
@@ -117,7 +117,7 @@ impl<M: WamModel> Core<M> {
         if self.compare_native {
             self.pending_reference = Some((observation.clone(), out.actions.clone()));
         }
-        Ok(out.actions)
+        Ok(out)
     }
 
     fn anticipate(&mut self, forecast: Option<Observation>) {
@@ -157,7 +157,7 @@ enum Command {
 }
 
 enum Reply<M: WamModel> {
-    Actions(Result<ActionChunk>),
+    Actions(Box<Result<ReplanOutput>>),
     Finished(Box<Result<Finished<M>>>),
 }
 
@@ -172,7 +172,7 @@ fn worker<M: WamModel>(mut core: Core<M>, commands: mpsc::Receiver<Command>, rep
         match command {
             Command::Replan(observation) => {
                 let r = core.replan(&observation);
-                if replies.send(Reply::Actions(r)).is_err() {
+                if replies.send(Reply::Actions(Box::new(r))).is_err() {
                     return;
                 }
             }
@@ -238,7 +238,7 @@ impl<M: WamModel> Episode<M> {
         let mut episode = Episode::start(engine, config)?;
         let mut replans = 0;
         loop {
-            let actions = episode.act(&observation)?;
+            let actions = episode.act(&observation)?.actions;
             replans += 1;
             if replans >= max {
                 break;
@@ -262,18 +262,18 @@ impl<M: WamModel> Episode<M> {
         &self.config
     }
 
-    /// The real observation is available: returns the action chunk of this replan. O2A runs
-    /// from this call to the chunk being available.
-    pub fn act(&mut self, observation: &Observation) -> Result<ActionChunk> {
+    /// The real observation is available: returns the action chunk of this replan and its
+    /// record. O2A runs from this call to the chunk being available.
+    pub fn act(&mut self, observation: &Observation) -> Result<ReplanOutput> {
         let t0 = Instant::now();
-        let actions = match &mut self.inner {
+        let out = match &mut self.inner {
             Inner::Sync(core) => core.replan(observation)?,
             Inner::Concurrent { commands, replies, .. } => {
                 commands
                     .send(Command::Replan(observation.clone()))
                     .map_err(|_| EngineError::Worker("hung up".into()))?;
                 match replies.recv() {
-                    Ok(Reply::Actions(r)) => r?,
+                    Ok(Reply::Actions(r)) => (*r)?,
                     Ok(Reply::Finished(_)) => return Err(EngineError::Worker("finished unexpectedly".into())),
                     Err(_) => return Err(EngineError::Worker("died during a replan".into())),
                 }
@@ -281,7 +281,7 @@ impl<M: WamModel> Episode<M> {
             Inner::Done => return Err(EngineError::Usage("act after finish".into())),
         };
         self.o2a_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        Ok(actions)
+        Ok(out)
     }
 
     /// Starts the anticipatory prefix of the next replan (returns at once in concurrent mode).

@@ -252,7 +252,7 @@ fn anticipate_returns_before_the_prefix_finishes() {
     let mut env = env_for(engine.model().spec(), 3);
     let obs = env.reset(0).unwrap();
     let mut ep = Episode::start(engine, config(Execution::Concurrent)).unwrap();
-    let actions = ep.act(&obs).unwrap();
+    let actions = ep.act(&obs).unwrap().actions;
     let forecast = env.forecast(&actions);
     let t0 = std::time::Instant::now();
     ep.anticipate(forecast).unwrap();

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 
 use anyhow::{anyhow, bail, Context, Result};
 use candle_core::Device;
-use wamachine_sim::tiny::policy::{weights_path, ModelFile};
+use wamachine_sim::tiny::ModelFile;
 use wamachine_sim::tiny::{read_train_log, train, TinySpec, TrainConfig, SHIPPED_STAGES};
 use wamachine_sim::TaskConfig;
 
@@ -71,7 +71,7 @@ fn main() -> Result<()> {
     let task = TaskConfig::reacher();
     let mut tc: TrainConfig = merge(recipe, train_over.as_deref())?;
     if let Some(prev) = &init {
-        tc.init = Some(weights_path(prev).display().to_string());
+        tc.init = Some(ModelFile::weights(prev).display().to_string());
     }
     let tiny: TinySpec = merge(TinySpec::shipped(), tiny_over.as_deref())?;
     std::fs::create_dir_all(&out)?;
@@ -87,7 +87,7 @@ fn main() -> Result<()> {
             p.step, p.loss, p.action_mse, p.lr, p.seconds
         )
     })?;
-    model.varmap.save(weights_path(&out))?;
+    model.varmap.save(ModelFile::weights(&out))?;
     std::fs::write(
         out.join("config.json"),
         serde_json::to_string_pretty(&ModelFile { task, tiny, stats: report.stats.clone() })?,

@@ -1,25 +1,24 @@
-//! Closed-loop evaluation of the tiny model through the stateful runtime: every episode runs
-//! the Cosmos adapter in the [`wamachine_stateful::Engine`] under the task's
-//! [`SimSource`], driven by [`wamachine_stateful::run_episode`], in each requested
-//! [`Mode`] (native, stateful, and the ablations) on the same episodes and the same noise
+//! Closed-loop evaluation of a trained model on the road: every episode runs the model's
+//! [`wamachine_policy::WamPolicy`] against the task's [`SimEnv`], driven by
+//! [`wamachine_policy::run_episode`], in each requested [`Mode`] (native, stateful, and the
+//! ablations) on the same episodes and the same noise
 //! (each (episode, replan) has its own generator). The result is the bench report shape
 //! (CONVENTIONS "Names") with `success_rate` in every mode.
 
 use std::time::Instant;
 
-use candle_core::Device;
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
+use wamachine_policy::{run_episode, PolicyError};
 use wamachine_stateful::{
-    run_episode, Decision, Engine, EngineError, EpisodeConfig, EpisodeReport, Execution, Forecast, Mode, ModeDetails,
-    ModeReport, OrDecision, Profile, RrDecision, TraceKind,
+    Decision, EpisodeReport, Execution, Mode, ModeDetails, ModeReport, OrDecision, Profile, RrDecision, TraceKind,
 };
 
-use crate::policy::EpisodeOutcome;
-use crate::source::SimSource;
-use crate::tiny::runtime::TinyModel;
+use crate::controller::EpisodeOutcome;
+use crate::env::SimEnv;
+use crate::tiny::model::TinyModel;
 use crate::world::Split;
 
 /// What to run.
@@ -61,7 +60,7 @@ pub struct GateSamples {
     /// Residual Rescaling attempts: cosine and relative fit error.
     pub rr_cos: Vec<f64>,
     pub rr_fit: Vec<f64>,
-    /// Observation Rebinding: the score S of every prefix checked, and its components e_m.
+    /// TaskObservation Rebinding: the score S of every prefix checked, and its components e_m.
     pub or_score: Vec<f64>,
     pub or_components: BTreeMap<String, Vec<f64>>,
 }
@@ -169,29 +168,18 @@ pub fn evaluate_mode(
     profile: &Profile,
     mode: Mode,
     opts: &EvalOptions,
-    device: &Device,
     mut progress: impl FnMut(&EpisodeOutcome),
-) -> Result<ModeResult, EngineError> {
+) -> Result<ModeResult, PolicyError> {
     let started = Instant::now();
-    let profile = profile.clone().with_mode(mode);
-    let mut source = SimSource::new(model.file().task.clone(), opts.split, opts.first, device.clone())
-        .with_codec(model.codec().clone());
+    let mut policy = model
+        .policy(profile.clone().with_mode(mode), opts.seed)?
+        .with_execution(opts.execution)
+        .with_compare_native(opts.compare_native && mode != Mode::Native);
+    let mut env = SimEnv::new(model.file().task.clone(), opts.split, opts.first);
     let mut reports: Vec<EpisodeReport> = Vec::with_capacity(opts.episodes as usize);
     for episode in 0..opts.episodes {
-        let goal = source.spec(episode).goal;
-        let policy = model.policy(goal).map_err(|e| EngineError::Tensor { during: "tiny policy".into(), source: e })?;
-        let engine = Engine::new(policy, profile.clone())?;
-        let config = EpisodeConfig {
-            episode,
-            seed: opts.seed,
-            execution: opts.execution,
-            forecast: Forecast::Model,
-            compare_native: opts.compare_native && mode != Mode::Native,
-            max_replans: opts.max_replans,
-        };
-        let (_, report) = run_episode(engine, &mut source, config)?;
-        reports.push(report);
-        if let Some(o) = source.outcomes().last() {
+        reports.push(run_episode(&mut policy, &mut env, episode, opts.max_replans, &mut |_| ())?);
+        if let Some(o) = env.outcomes().last() {
             progress(o);
         }
     }
@@ -200,20 +188,14 @@ pub fn evaluate_mode(
         report: ModeReport::aggregate(&reports),
         details: ModeDetails::aggregate(&reports),
         gates: GateSamples::collect(&reports),
-        outcomes: source.outcomes().to_vec(),
+        outcomes: env.outcomes().to_vec(),
         episodes: reports,
         seconds: started.elapsed().as_secs_f64(),
     })
 }
 
 /// Runs every mode of `opts` on the same episodes.
-pub fn evaluate(
-    model: &TinyModel,
-    profile: &Profile,
-    opts: &EvalOptions,
-    device: &Device,
-) -> Result<EvalReport, EngineError> {
-    let modes =
-        opts.modes.iter().map(|&m| evaluate_mode(model, profile, m, opts, device, |_| ())).collect::<Result<_, _>>()?;
+pub fn evaluate(model: &TinyModel, profile: &Profile, opts: &EvalOptions) -> Result<EvalReport, PolicyError> {
+    let modes = opts.modes.iter().map(|&m| evaluate_mode(model, profile, m, opts, |_| ())).collect::<Result<_, _>>()?;
     Ok(EvalReport { split: opts.split, first: opts.first, episodes: opts.episodes, modes })
 }

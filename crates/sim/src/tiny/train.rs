@@ -21,12 +21,12 @@ use wamachine_core::SplitDit;
 use wamachine_cosmos::{Config, CosmosDit, Denoiser, NoisyLatent};
 
 use crate::config::TaskConfig;
+use crate::controller::{Expert, SimError};
 use crate::demo::{demonstrations, DemoConfig, Sample};
-use crate::policy::{Expert, SimError};
-use crate::render::Image;
-use crate::tiny::latent::{LatentCodec, LatentStats};
+use crate::render::Frame;
 use crate::tiny::spec::TinySpec;
-use crate::world::{EpisodeSpec, Observation, Split, CONTEXT_DIM, CONTEXT_TOKENS};
+use crate::world::{EpisodeSpec, Split, TaskObservation, CONTEXT_DIM, CONTEXT_TOKENS};
+use wamachine_policy::dct::{DctCodec, LatentStats};
 
 /// Settings of a training run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -97,9 +97,8 @@ impl TrainConfig {
     /// 32 and a lower peak learning rate each time: 3000 steps at 5e-4 → 2e-5, then 3000 steps
     /// at 3e-4 → 1e-5 (≈ 0.6 s per step on one CPU thread). Stages 4 and 5 draw from
     /// demonstrations of 20,000 train-split episodes (the first 3000 are stage 1–3's, so the
-    /// latent statistics are unchanged): stage 4 ran on an H100 (`--device cuda`, 0.15 s per
-    /// step), 2000 steps at batch 128, 3e-4 → 1e-5; stage 5 on the CPU again, 3000 steps at
-    /// batch 32, 1.5e-4 → 5e-6.
+    /// latent statistics are unchanged): stage 4 is 2000 steps at batch 128, 3e-4 → 1e-5 (a GPU
+    /// stage, `--device cuda`); stage 5 3000 steps at batch 32, 1.5e-4 → 5e-6.
     pub fn shipped_stage(k: usize) -> Option<Self> {
         let stage1 = Self::shipped();
         let continued =
@@ -176,12 +175,12 @@ struct Compact {
     sample: Sample,
 }
 
-fn quantize(img: &Image) -> Vec<u8> {
+fn quantize(img: &Frame) -> Vec<u8> {
     img.to_u8()
 }
 
-fn dequantize(size: usize, bytes: &[u8]) -> Image {
-    Image::from_chw(size, bytes.iter().map(|&b| b as f32 / 255.0).collect()).expect("3·S·S bytes")
+fn dequantize(size: usize, bytes: &[u8]) -> Frame {
+    Frame::from_chw(size, bytes.iter().map(|&b| b as f32 / 255.0).collect()).expect("3·S·S bytes")
 }
 
 impl Compact {
@@ -192,7 +191,7 @@ impl Compact {
             quantize(&s.future.image),
             quantize(&s.future.wrist),
         ];
-        let empty = Image::filled(0, [0.0; 3]);
+        let empty = Frame::filled(0, [0.0; 3]);
         for img in [&mut s.observation.image, &mut s.observation.wrist, &mut s.future.image, &mut s.future.wrist] {
             *img = empty.clone();
         }
@@ -202,8 +201,8 @@ impl Compact {
     fn expand(&self, size: usize) -> Sample {
         let mut s = self.sample.clone();
         let img = |k: usize| dequantize(size, &self.images[k]);
-        s.observation = Observation { image: img(0), wrist: img(1), ..s.observation };
-        s.future = Observation { image: img(2), wrist: img(3), ..s.future };
+        s.observation = TaskObservation { image: img(0), wrist: img(1), ..s.observation };
+        s.future = TaskObservation { image: img(2), wrist: img(3), ..s.future };
         s
     }
 }
@@ -357,6 +356,43 @@ pub enum TrainError {
     Invalid(String),
 }
 
+/// The clean training latent x0 `[C, T, H, W]` of a demonstration sample: its conditioning
+/// frames as the inference condition builds them ([`DctCodec::conditioning`]), and the targets
+/// of every generated frame (actions, future proprio, future images, value mapped to [−1, 1] by
+/// `2v − 1`).
+pub fn training_target(codec: &DctCodec, sample: &Sample) -> Vec<f32> {
+    let l = codec.layout();
+    let o = &sample.observation;
+    let mut buf = codec.conditioning(
+        &o.proprio,
+        &codec.encode_image(&o.wrist.to_image()),
+        &codec.encode_image(&o.image.to_image()),
+    );
+    for t in l.conditioning_frames..l.latent_frames {
+        codec.put_blank(&mut buf, t);
+    }
+    let actions: Vec<f32> = sample.actions.iter().flatten().copied().collect();
+    codec.put_vector(&mut buf, l.action_frame, &actions);
+    if let Some(t) = l.future_proprio_frame {
+        codec.put_vector(&mut buf, t, &sample.future.proprio);
+    }
+    if let Some(t) = l.future_wrist_frame {
+        codec.put_image(&mut buf, t, &sample.future.wrist.to_image());
+    }
+    if let Some(t) = l.future_primary_frame {
+        codec.put_image(&mut buf, t, &sample.future.image.to_image());
+    }
+    if let Some(t) = l.value_frame {
+        codec.put_vector(&mut buf, t, &[2.0 * sample.value - 1.0]);
+    }
+    buf
+}
+
+/// A batch `[B, C, T, H, W]` of sample buffers.
+pub fn batch(codec: &DctCodec, buffers: &[&[f32]], device: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(buffers.concat(), codec.shape(buffers.len()), device)
+}
+
 /// Trains a model from scratch; `progress` sees every loss-curve point as it is made.
 pub fn train(
     task: &TaskConfig,
@@ -374,9 +410,14 @@ pub fn train(
     let specs = EpisodeSpec::range(Split::Train, 0, tc.episodes);
     let (samples, outcomes) = demonstrations(task, &DemoConfig::default(), &specs, &mut Expert::default())?;
     let demo_success_rate = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
-    let images = samples.iter().take(4000).flat_map(|s| [&s.observation.image, &s.observation.wrist]);
-    let stats = LatentStats::fit(tiny, task.image_size, images);
-    let codec = LatentCodec::new(&cfg, tiny, task.image_size, stats.clone());
+    let images: Vec<_> = samples
+        .iter()
+        .take(4000)
+        .flat_map(|s| [s.observation.image.to_image(), s.observation.wrist.to_image()])
+        .collect();
+    let stats = LatentStats::fit(tiny.block, tiny.dct_max_order, task.image_size, &images);
+    let codec = DctCodec::new(&cfg, tiny.block, tiny.dct_max_order, task.image_size, stats.clone())
+        .map_err(|e| TrainError::Invalid(e.to_string()))?;
     let data: Vec<Compact> = samples.into_iter().map(Compact::new).collect();
     if data.is_empty() {
         return Err(TrainError::Invalid("no demonstration samples".into()));
@@ -408,7 +449,7 @@ pub fn train(
         let mut text = Vec::with_capacity(tc.batch * CONTEXT_TOKENS * CONTEXT_DIM);
         for &i in &picks {
             let s = data[i].expand(task.image_size);
-            x0.extend(codec.training_target(&s));
+            x0.extend(training_target(&codec, &s));
             text.extend(s.observation.goal.context_tokens());
         }
         let sigma: Vec<f64> = (0..tc.batch)

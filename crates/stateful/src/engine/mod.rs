@@ -58,6 +58,14 @@ pub struct ActionChunk {
     pub tensor: Tensor,
 }
 
+impl ActionChunk {
+    /// Row `i` of a `[horizon, action_dim]` chunk.
+    pub fn row(&self, i: usize) -> &[f32] {
+        let d = self.shape.get(1).copied().unwrap_or(self.values.len());
+        &self.values[i * d..(i + 1) * d]
+    }
+}
+
 /// What a replan returns.
 #[derive(Clone, Debug)]
 pub struct ReplanOutput {

@@ -1,34 +1,39 @@
-//! Policies on the task and the closed-loop rollout: the [`Expert`], the [`RandomPolicy`] and
-//! the [`OpenLoop`] baseline wrapper, plus [`run_episode`] / [`evaluate`].
+//! Controllers on the task and their closed-loop rollout: the scripted [`Expert`], the
+//! [`RandomController`] and [`OpenLoop`] baselines, a road policy as a controller
+//! ([`PolicyController`]), plus [`rollout`] / [`evaluate`]. A controller may read the privileged
+//! world state; learned models run as [`wamachine_policy::Policy`] on the road.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::config::{ConfigError, TaskConfig};
-use crate::world::{mix, Action, EpisodeSpec, Observation, World};
+use wamachine_policy::Policy;
 
-/// A failure of a policy or of a rollout.
+use crate::config::{ConfigError, TaskConfig};
+use crate::env::raw_observation;
+use crate::world::{mix, Action, EpisodeSpec, TaskObservation, World};
+
+/// A failure of a controller or of a rollout.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     #[error(transparent)]
     Config(#[from] ConfigError),
-    #[error("policy `{policy}` returned an empty chunk at step {step}")]
-    EmptyChunk { policy: String, step: usize },
-    #[error("policy `{policy}` failed at step {step}: {source}")]
-    Policy {
-        policy: String,
+    #[error("controller `{controller}` returned an empty chunk at step {step}")]
+    EmptyChunk { controller: String, step: usize },
+    #[error("controller `{controller}` failed at step {step}: {source}")]
+    Controller {
+        controller: String,
         step: usize,
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
 }
 
-/// The error a policy's `act` returns (a learned policy's tensor errors, …).
-pub type PolicyError = Box<dyn std::error::Error + Send + Sync>;
+/// The error a controller's `act` returns (a learned policy's errors, …).
+pub type ControllerError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Something that maps the observation at the start of a chunk to the chunk's actions.
-pub trait Policy {
+pub trait Controller {
     /// Short name for reports.
     fn name(&self) -> String;
 
@@ -40,17 +45,17 @@ pub trait Policy {
     /// The next chunk (1..=`chunk` actions; extra actions are not executed). `world` is the
     /// privileged state: the expert reads the agent and target positions from it (both are
     /// visible in the observation too); learned and baseline policies must ignore it.
-    fn act(&mut self, obs: &Observation, world: &World) -> Result<Vec<Action>, PolicyError>;
+    fn act(&mut self, obs: &TaskObservation, world: &World) -> Result<Vec<Action>, ControllerError>;
 }
 
-impl<P: Policy + ?Sized> Policy for &mut P {
+impl<P: Controller + ?Sized> Controller for &mut P {
     fn name(&self) -> String {
         (**self).name()
     }
     fn reset(&mut self, spec: &EpisodeSpec) {
         (**self).reset(spec)
     }
-    fn act(&mut self, obs: &Observation, world: &World) -> Result<Vec<Action>, PolicyError> {
+    fn act(&mut self, obs: &TaskObservation, world: &World) -> Result<Vec<Action>, ControllerError> {
         (**self).act(obs, world)
     }
 }
@@ -100,12 +105,12 @@ impl Expert {
     }
 }
 
-impl Policy for Expert {
+impl Controller for Expert {
     fn name(&self) -> String {
         "expert".into()
     }
 
-    fn act(&mut self, _obs: &Observation, world: &World) -> Result<Vec<Action>, PolicyError> {
+    fn act(&mut self, _obs: &TaskObservation, world: &World) -> Result<Vec<Action>, ControllerError> {
         let cfg = world.config();
         Ok(self.plan(cfg, world.agent_position(), world.agent_velocity(), world.target_position(world.goal())))
     }
@@ -113,17 +118,17 @@ impl Policy for Expert {
 
 /// Independent uniform actions in [−1, 1]² every step, seeded per episode.
 #[derive(Clone, Debug)]
-pub struct RandomPolicy {
+pub struct RandomController {
     rng: ChaCha8Rng,
 }
 
-impl Default for RandomPolicy {
+impl Default for RandomController {
     fn default() -> Self {
         Self { rng: ChaCha8Rng::seed_from_u64(0) }
     }
 }
 
-impl Policy for RandomPolicy {
+impl Controller for RandomController {
     fn name(&self) -> String {
         "random".into()
     }
@@ -132,7 +137,7 @@ impl Policy for RandomPolicy {
         self.rng = ChaCha8Rng::seed_from_u64(mix(spec.seed ^ 0x0BAD_5EED));
     }
 
-    fn act(&mut self, _obs: &Observation, world: &World) -> Result<Vec<Action>, PolicyError> {
+    fn act(&mut self, _obs: &TaskObservation, world: &World) -> Result<Vec<Action>, ControllerError> {
         Ok((0..world.config().chunk)
             .map(|_| [self.rng.random_range(-1.0..=1.0), self.rng.random_range(-1.0..=1.0)])
             .collect())
@@ -161,7 +166,7 @@ impl<P> OpenLoop<P> {
     }
 }
 
-impl<P: Policy> Policy for OpenLoop<P> {
+impl<P: Controller> Controller for OpenLoop<P> {
     fn name(&self) -> String {
         format!("open-loop({})", self.inner.name())
     }
@@ -171,7 +176,7 @@ impl<P: Policy> Policy for OpenLoop<P> {
         self.inner.reset(spec);
     }
 
-    fn act(&mut self, obs: &Observation, world: &World) -> Result<Vec<Action>, PolicyError> {
+    fn act(&mut self, obs: &TaskObservation, world: &World) -> Result<Vec<Action>, ControllerError> {
         let belief = self.belief.get_or_insert_with(|| world.frozen());
         let chunk = if belief.step_index() == 0 {
             self.inner.act(obs, belief)?
@@ -185,6 +190,40 @@ impl<P: Policy> Policy for OpenLoop<P> {
             belief.step(a);
         }
         Ok(chunk)
+    }
+}
+
+/// A road policy as a controller: it sees the controller's observations (e.g. an
+/// [`OpenLoop`] belief) as raw observations and returns its chunk; each episode is a new
+/// episode of the policy (its noise index counts up from 0).
+pub struct PolicyController<'a> {
+    policy: &'a mut dyn Policy,
+    pending: Option<EpisodeSpec>,
+    episode: u64,
+}
+
+impl<'a> PolicyController<'a> {
+    pub fn new(policy: &'a mut dyn Policy) -> Self {
+        Self { policy, pending: None, episode: 0 }
+    }
+}
+
+impl Controller for PolicyController<'_> {
+    fn name(&self) -> String {
+        self.policy.id().to_string()
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) {
+        self.pending = Some(*spec);
+    }
+
+    fn act(&mut self, obs: &TaskObservation, _world: &World) -> Result<Vec<Action>, ControllerError> {
+        if let Some(spec) = self.pending.take() {
+            self.policy.begin(spec.goal.instruction(), self.episode)?;
+            self.episode += 1;
+        }
+        let out = self.policy.act(&raw_observation(obs))?;
+        Ok(out.actions.values.chunks(2).map(|a| [a[0], a.get(1).copied().unwrap_or(0.0)]).collect())
     }
 }
 
@@ -203,7 +242,7 @@ pub struct EpisodeOutcome {
 
 /// Runs one closed-loop episode: observe, query the policy for a chunk, execute it (stopping
 /// at success or the step limit), repeat.
-pub fn run_episode<P: Policy + ?Sized>(
+pub fn rollout<P: Controller + ?Sized>(
     cfg: &TaskConfig,
     spec: EpisodeSpec,
     policy: &mut P,
@@ -213,13 +252,13 @@ pub fn run_episode<P: Policy + ?Sized>(
     let mut replans = 0;
     while !world.done() {
         let obs = world.observe();
-        let chunk = policy.act(&obs, &world).map_err(|source| SimError::Policy {
-            policy: policy.name(),
+        let chunk = policy.act(&obs, &world).map_err(|source| SimError::Controller {
+            controller: policy.name(),
             step: world.step_index(),
             source,
         })?;
         if chunk.is_empty() {
-            return Err(SimError::EmptyChunk { policy: policy.name(), step: world.step_index() });
+            return Err(SimError::EmptyChunk { controller: policy.name(), step: world.step_index() });
         }
         replans += 1;
         for &a in chunk.iter().take(cfg.chunk) {
@@ -240,7 +279,7 @@ pub fn run_episode<P: Policy + ?Sized>(
 /// Success statistics of a policy over a set of episodes.
 #[derive(Clone, Debug, Serialize)]
 pub struct Evaluation {
-    pub policy: String,
+    pub controller: String,
     pub episodes: usize,
     pub successes: usize,
     pub success_rate: f64,
@@ -251,17 +290,17 @@ pub struct Evaluation {
 }
 
 /// Runs every episode of `specs` with `policy`.
-pub fn evaluate<P: Policy + ?Sized>(
+pub fn evaluate<P: Controller + ?Sized>(
     cfg: &TaskConfig,
     specs: &[EpisodeSpec],
     policy: &mut P,
 ) -> Result<Evaluation, SimError> {
-    let outcomes = specs.iter().map(|&s| run_episode(cfg, s, policy)).collect::<Result<Vec<_>, _>>()?;
+    let outcomes = specs.iter().map(|&s| rollout(cfg, s, policy)).collect::<Result<Vec<_>, _>>()?;
     let successes = outcomes.iter().filter(|o| o.success).count();
     let success_steps: usize = outcomes.iter().filter(|o| o.success).map(|o| o.steps).sum();
     let n = outcomes.len().max(1) as f64;
     Ok(Evaluation {
-        policy: policy.name(),
+        controller: policy.name(),
         episodes: outcomes.len(),
         successes,
         success_rate: successes as f64 / n,

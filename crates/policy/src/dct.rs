@@ -1,25 +1,25 @@
-//! Observations ↔ the tiny model's latents.
+//! The block-DCT pixel code: the encoder of the models trained on the reacher task
+//! (`crates/sim`), standing in for the Wan VAE.
 //!
-//! There is no VAE. An image's latent is a fixed linear code, JPEG-like: the image is scaled
-//! to [−1, 1] (`2v − 1`), cut into `f×f` blocks, and each block of each colour keeps its
+//! An image's latent is a fixed linear code, JPEG-like: the image (values in [0, 1]) is scaled to
+//! [−1, 1] (`2v − 1`), cut into `f×f` blocks, and each block of each colour keeps its
 //! orthonormal 2-D DCT-II coefficients of the low frequencies `(u, v)`, `u + v ≤ order`
 //! (ordered by `u + v`, then `u` descending). Channel `c·terms + j` of latent position
 //! `(by, bx)` holds term `j` of colour `c` of block `(by, bx)`, standardised per channel with
 //! the training images' statistics ([`LatentStats`], as Cosmos standardises Wan latents).
-//! Decoding is the transpose (the projection onto the kept frequencies). The vectors (proprio,
-//! action chunk, value) are injected by the Cosmos tiling (spec §6: `flat[i] = v[i mod n]`
-//! over the (C, H, W)-flattened frame) and read back by averaging
-//! ([`wamachine_cosmos::Layout::read_actions`] and friends). Blank frames hold the code of a
-//! black image. Sample buffers are `[C, T, H, W]` row-major, channel slowest.
+//! Decoding is the transpose (the projection onto the kept frequencies), clamped to [0, 1].
+//!
+//! [`DctCodec`] also lays the codes out in a Cosmos sample buffer `[C, T, H, W]` (row-major,
+//! channel slowest): blank frames hold the code of a black image, vectors (proprio, actions) are
+//! tiled over a frame (spec §6 `flat[i] = v[i mod n]`), so that training targets and the
+//! inference condition are built by the same code.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use wamachine_cosmos::{Config, Layout};
 
-use crate::demo::Sample;
-use crate::render::Image;
-use crate::tiny::spec::TinySpec;
-use crate::world::{Action, Observation, ACTION_DIM};
+use crate::error::{PolicyError, Result};
+use crate::image::Image;
 
 /// Per-channel mean and standard deviation of the DCT coefficients.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -34,10 +34,15 @@ impl LatentStats {
         Self { mean: vec![0.0; channels], std: vec![1.0; channels] }
     }
 
-    /// Statistics of the raw coefficients over `images` (std floored at 1e-3).
-    pub fn fit<'a>(spec: &TinySpec, image_size: usize, images: impl IntoIterator<Item = &'a Image>) -> Self {
-        let raw = DctCode::new(spec, image_size);
-        let c = spec.latent_channels();
+    /// Statistics of the raw coefficients of `images` (std floored at 1e-3).
+    pub fn fit<'a>(
+        block: usize,
+        max_order: usize,
+        image_size: usize,
+        images: impl IntoIterator<Item = &'a Image>,
+    ) -> Self {
+        let raw = DctCode::new(block, max_order, image_size);
+        let c = 3 * raw.terms;
         let (mut sum, mut sq, mut n) = (vec![0f64; c], vec![0f64; c], 0usize);
         let plane = raw.side * raw.side;
         for img in images {
@@ -58,6 +63,12 @@ impl LatentStats {
     }
 }
 
+/// DCT terms kept per colour channel: `(u, v)` with `u + v ≤ max_order`.
+pub fn dct_terms(max_order: usize) -> usize {
+    let k = max_order + 1;
+    k * (k + 1) / 2
+}
+
 /// The raw block-DCT code of an image (no standardisation).
 #[derive(Clone, Debug)]
 struct DctCode {
@@ -70,10 +81,10 @@ struct DctCode {
 }
 
 impl DctCode {
-    fn new(spec: &TinySpec, image_size: usize) -> Self {
-        let f = spec.block;
+    fn new(block: usize, max_order: usize, image_size: usize) -> Self {
+        let f = block;
         let mut freqs = Vec::new();
-        for order in 0..=spec.dct_max_order {
+        for order in 0..=max_order {
             for u in (0..=order).rev() {
                 freqs.push((u, order - u));
             }
@@ -104,7 +115,7 @@ impl DctCode {
                         let mut acc = 0f32;
                         for y in 0..f {
                             for x in 0..f {
-                                acc += (2.0 * image.pixel(c, by * f + y, bx * f + x) - 1.0) * b[y * f + x];
+                                acc += (2.0 * image.at(by * f + y, bx * f + x, c) - 1.0) * b[y * f + x];
                             }
                         }
                         out[((c * terms + j) * side + by) * side + bx] = acc;
@@ -115,10 +126,10 @@ impl DctCode {
         out
     }
 
-    /// The image of `[3·terms, side, side]` coefficients, clamped to [0, 1] if `clamp`.
+    /// The `[S, S, 3]` image of `[3·terms, side, side]` coefficients, clamped to [0, 1] if `clamp`.
     fn decode(&self, code: &[f32], clamp: bool) -> Image {
         let (f, side, terms, s) = (self.block, self.side, self.terms, self.image_size);
-        let mut data = vec![0f32; 3 * s * s];
+        let mut chw = vec![0f32; 3 * s * s];
         for c in 0..3 {
             for by in 0..side {
                 for bx in 0..side {
@@ -127,35 +138,57 @@ impl DctCode {
                         let b = &self.basis[j * f * f..(j + 1) * f * f];
                         for y in 0..f {
                             for x in 0..f {
-                                data[(c * s + by * f + y) * s + bx * f + x] += a * b[y * f + x];
+                                chw[(c * s + by * f + y) * s + bx * f + x] += a * b[y * f + x];
                             }
                         }
                     }
                 }
             }
         }
-        for v in &mut data {
+        for v in &mut chw {
             *v = (*v + 1.0) * 0.5;
             if clamp {
                 *v = v.clamp(0.0, 1.0);
             }
         }
-        Image::from_chw(s, data).expect("3·S·S values")
+        let hwc = (0..s * s * 3).map(|i| chw[(i % 3) * s * s + i / 3]).collect();
+        Image::new(s, s, 3, hwc).expect("S·S·3 values")
     }
 }
 
-/// Encoder / decoder between task observations and latent frames of one config.
+/// Images ↔ latent frames of one Cosmos config, and the sample-buffer layout.
 #[derive(Clone, Debug)]
-pub struct LatentCodec {
+pub struct DctCodec {
     layout: Layout,
     channels: usize,
     dct: DctCode,
     stats: LatentStats,
 }
 
-impl LatentCodec {
-    pub fn new(cfg: &Config, spec: &TinySpec, image_size: usize, stats: LatentStats) -> Self {
-        Self { layout: cfg.layout.clone(), channels: cfg.in_channels, dct: DctCode::new(spec, image_size), stats }
+impl DctCodec {
+    /// The code of `block × block` pixel blocks, DCT orders up to `max_order`, for
+    /// `image_size²` frames and the latent layout of `cfg`.
+    pub fn new(cfg: &Config, block: usize, max_order: usize, image_size: usize, stats: LatentStats) -> Result<Self> {
+        let dct = DctCode::new(block, max_order, image_size);
+        let l = &cfg.layout;
+        if block == 0 || !image_size.is_multiple_of(block) || (dct.side, dct.side) != (l.latent_height, l.latent_width)
+        {
+            return Err(PolicyError::Usage(format!(
+                "dct: {block}×{block} blocks of a {image_size}² image do not give the {}×{} latent grid",
+                l.latent_height, l.latent_width
+            )));
+        }
+        if 3 * dct.terms != cfg.in_channels || stats.mean.len() != cfg.in_channels || stats.std.len() != cfg.in_channels
+        {
+            return Err(PolicyError::Usage(format!(
+                "dct: {} terms × 3 colours, {} / {} statistics, but the DiT has {} latent channels",
+                dct.terms,
+                stats.mean.len(),
+                stats.std.len(),
+                cfg.in_channels
+            )));
+        }
+        Ok(Self { layout: cfg.layout.clone(), channels: cfg.in_channels, dct, stats })
     }
 
     pub fn layout(&self) -> &Layout {
@@ -164,6 +197,11 @@ impl LatentCodec {
 
     pub fn stats(&self) -> &LatentStats {
         &self.stats
+    }
+
+    /// Side of the square frames it codes.
+    pub fn image_size(&self) -> usize {
+        self.dct.image_size
     }
 
     /// Values of one latent frame (C·H·W).
@@ -198,7 +236,7 @@ impl LatentCodec {
         code
     }
 
-    /// The image of a standardised latent frame `[C, H, W]`.
+    /// The image (in [0, 1]) of a standardised latent frame `[C, H, W]`.
     pub fn decode_image(&self, frame: &[f32]) -> Image {
         let plane = self.dct.side * self.dct.side;
         let raw: Vec<f32> =
@@ -217,7 +255,8 @@ impl LatentCodec {
         out
     }
 
-    fn put_frame(&self, buf: &mut [f32], t: usize, frame: &[f32]) {
+    /// Writes latent frame `frame` `[C, H, W]` into frame `t` of a sample buffer.
+    pub fn put_frame(&self, buf: &mut [f32], t: usize, frame: &[f32]) {
         let hw = self.layout.latent_height * self.layout.latent_width;
         for k in 0..self.channels {
             let start = self.at(k, t, 0, 0);
@@ -236,10 +275,6 @@ impl LatentCodec {
         self.decode_image(&self.frame(buf, t))
     }
 
-    fn blank(&self) -> Vec<f32> {
-        self.encode_image(&Image::filled(self.dct.image_size, [0.0; 3]))
-    }
-
     /// Tiles `v` over frame `t` (spec §6 injection).
     pub fn put_vector(&self, buf: &mut [f32], t: usize, v: &[f32]) {
         let (h, w) = (self.layout.latent_height, self.layout.latent_width);
@@ -253,25 +288,15 @@ impl LatentCodec {
         }
     }
 
-    fn fill(&self, buf: &mut [f32], t: usize, value: f32) {
-        self.put_vector(buf, t, &[value]);
-    }
-
-    fn put_blank(&self, buf: &mut [f32], t: usize) {
-        let blank = self.blank();
+    /// Frame `t` filled with the code of a black image.
+    pub fn put_blank(&self, buf: &mut [f32], t: usize) {
+        let blank = self.encode_image(&Image::filled(self.dct.image_size, self.dct.image_size, 3, 0.0));
         self.put_frame(buf, t, &blank);
     }
 
-    /// The conditioning frames of an observation; generated frames are left at 0.
-    pub fn condition(&self, obs: &Observation) -> Vec<f32> {
-        let mut buf = vec![0f32; self.sample_len()];
-        self.write_condition(&mut buf, obs);
-        buf
-    }
-
-    /// The conditioning frames of a *predicted* observation given as latents: the future
-    /// proprio and the generated future wrist / primary frames (`[C, H, W]` each).
-    pub fn condition_from_frames(&self, proprio: &[f32], wrist: &[f32], primary: &[f32]) -> Vec<f32> {
+    /// A sample buffer whose conditioning frames hold `proprio` and the latent frames of the
+    /// wrist and primary cameras (`[C, H, W]` each), blank elsewhere; generated frames are 0.
+    pub fn conditioning(&self, proprio: &[f32], wrist: &[f32], primary: &[f32]) -> Vec<f32> {
         let l = &self.layout;
         let mut buf = vec![0f32; self.sample_len()];
         for t in 0..l.conditioning_frames {
@@ -289,139 +314,84 @@ impl LatentCodec {
         buf
     }
 
-    fn write_condition(&self, buf: &mut [f32], obs: &Observation) {
-        let l = &self.layout;
-        for t in 0..l.conditioning_frames {
-            self.put_blank(buf, t);
-        }
-        if let Some(t) = l.proprio_frame {
-            self.put_vector(buf, t, &obs.proprio);
-        }
-        if let Some(t) = l.wrist_frame {
-            self.put_image(buf, t, &obs.wrist);
-        }
-        if let Some(t) = l.primary_frame {
-            self.put_image(buf, t, &obs.image);
-        }
-    }
-
-    /// The clean training latent x0 of a demonstration sample: its conditioning frames and
-    /// the targets of every generated frame (actions, future proprio, future images, value
-    /// mapped to [−1, 1] by `2v − 1`).
-    pub fn training_target(&self, sample: &Sample) -> Vec<f32> {
-        let l = &self.layout;
-        let mut buf = vec![0f32; self.sample_len()];
-        self.write_condition(&mut buf, &sample.observation);
-        for t in l.conditioning_frames..l.latent_frames {
-            self.put_blank(&mut buf, t);
-        }
-        let actions: Vec<f32> = sample.actions.iter().flatten().copied().collect();
-        self.put_vector(&mut buf, l.action_frame, &actions);
-        if let Some(t) = l.future_proprio_frame {
-            self.put_vector(&mut buf, t, &sample.future.proprio);
-        }
-        if let Some(t) = l.future_wrist_frame {
-            self.put_image(&mut buf, t, &sample.future.wrist);
-        }
-        if let Some(t) = l.future_primary_frame {
-            self.put_image(&mut buf, t, &sample.future.image);
-        }
-        if let Some(t) = l.value_frame {
-            self.fill(&mut buf, t, 2.0 * sample.value - 1.0);
-        }
-        buf
-    }
-
-    /// A batch `[B, C, T, H, W]` from sample buffers.
-    pub fn batch(&self, buffers: &[&[f32]], device: &Device) -> Result<Tensor> {
-        let mut all = Vec::with_capacity(buffers.len() * self.sample_len());
-        for b in buffers {
-            all.extend_from_slice(b);
-        }
-        Tensor::from_vec(all, self.shape(buffers.len()), device)
-    }
-
-    /// The action chunk of a final sample `[1, C, T, H, W]`, clipped to [−1, 1].
-    pub fn actions(&self, sample: &Tensor) -> Result<Vec<Action>> {
-        let a = self.layout.read_actions(sample)?.flatten_all()?.to_vec1::<f32>()?;
-        Ok(a.chunks(ACTION_DIM).map(|c| [c[0].clamp(-1.0, 1.0), c[1].clamp(-1.0, 1.0)]).collect())
+    /// The `[1, C, T_c, H, W]` conditioning latents of a sample buffer.
+    pub fn conditioning_latents(&self, buf: Vec<f32>, device: &Device) -> candle_core::Result<Tensor> {
+        let tc = self.layout.conditioning_frames;
+        Tensor::from_vec(buf, self.shape(1), device)?.narrow(2, 0, tc)?.contiguous()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::demo::{demonstrate, DemoConfig};
-    use crate::tiny::TinySpec;
-    use crate::{EpisodeSpec, Expert, Split, TaskConfig};
 
-    fn setup() -> (TaskConfig, TinySpec, Config, Vec<Sample>) {
-        let task = TaskConfig::reacher();
-        let spec = TinySpec::shipped();
-        let cfg = spec.cosmos_config(&task);
-        let (samples, _) =
-            demonstrate(&task, &DemoConfig::default(), EpisodeSpec::of(Split::Train, 1), &mut Expert::default())
-                .unwrap();
-        (task, spec, cfg, samples)
+    fn image(seed: usize) -> Image {
+        let s = 16;
+        let data = (0..s * s * 3).map(|i| (((i * 37 + seed * 11) % 97) as f32) / 96.0).collect();
+        Image::new(s, s, 3, data).unwrap()
+    }
+
+    fn cfg(max_order: usize) -> Config {
+        let mut cfg = Config::libero_2b();
+        cfg.layout.latent_height = 2;
+        cfg.layout.latent_width = 2;
+        cfg.in_channels = 3 * dct_terms(max_order);
+        cfg
     }
 
     #[test]
-    fn dct_code_is_an_orthonormal_projection() {
-        let (task, spec, cfg, samples) = setup();
-        let images: Vec<&Image> = samples.iter().flat_map(|s| [&s.observation.image, &s.observation.wrist]).collect();
-        let stats = LatentStats::fit(&spec, task.image_size, images.iter().copied());
-        let codec = LatentCodec::new(&cfg, &spec, task.image_size, stats);
+    fn the_code_is_an_orthonormal_projection() {
+        let images: Vec<Image> = (0..4).map(image).collect();
+        let stats = LatentStats::fit(8, 2, 16, &images);
+        let codec = DctCodec::new(&cfg(2), 8, 2, 16, stats).unwrap();
         let dct = &codec.dct;
-        // Orthonormal basis: <b_i, b_j> = δ_ij.
-        let n = spec.block * spec.block;
+        let n = 64;
         for i in 0..dct.terms {
             for j in 0..dct.terms {
                 let d: f32 = (0..n).map(|k| dct.basis[i * n + k] * dct.basis[j * n + k]).sum();
                 assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5, "<b{i}, b{j}> = {d}");
             }
         }
-        let mut worst = 0f32;
-        for img in images {
+        for img in &images {
             let raw = dct.encode(img);
-            // A projection: coding the (unclamped) decoded image again gives the same code.
+            // coding the (unclamped) decoded image again gives the same code
             let again = dct.encode(&dct.decode(&raw, false));
             let drift = raw.iter().zip(&again).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(drift < 1e-4, "re-coding drift {drift}");
-            // Standardisation is undone exactly, and the code keeps the coarse image.
+            // standardisation is undone exactly
             let back = codec.decode_image(&codec.encode_image(img));
-            assert!(back.rmse(&dct.decode(&raw, true)) < 1e-5);
-            worst = worst.max(img.rmse(&back));
+            let want = dct.decode(&raw, true);
+            let err = back.data().iter().zip(want.data()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(err < 1e-5, "{err}");
         }
-        println!("largest reconstruction RMSE {worst}");
-        assert!(worst < 0.12, "reconstruction RMSE {worst}");
     }
 
     #[test]
-    fn vectors_and_actions_round_trip() {
-        let (task, spec, cfg, samples) = setup();
-        let codec = LatentCodec::new(&cfg, &spec, task.image_size, LatentStats::identity(cfg.in_channels));
-        let s = &samples[0];
-        let x0 = codec.training_target(s);
-        assert_eq!(x0.len(), codec.sample_len());
-        let l = codec.layout();
-        assert_eq!(codec.frame(&x0, l.primary_frame.unwrap()), codec.encode_image(&s.observation.image));
-        assert_eq!(codec.frame(&x0, l.future_wrist_frame.unwrap()), codec.encode_image(&s.future.wrist));
-        let t = codec.batch(&[&x0], &Device::Cpu).unwrap();
-        let actions = codec.actions(&t).unwrap();
-        for (a, b) in actions.iter().zip(&s.actions) {
-            assert!((a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6);
+    fn a_constant_image_is_its_dc_term() {
+        // 2v − 1 = 0.5 over an 8×8 block: DC = 0.5 · 8 (orthonormal), every other term 0
+        let codec = DctCodec::new(&cfg(1), 8, 1, 16, LatentStats::identity(9)).unwrap();
+        let code = codec.encode_image(&Image::filled(16, 16, 3, 0.75));
+        let plane = 4;
+        for (k, v) in code.iter().enumerate() {
+            let want = if (k / plane) % 3 == 0 { 4.0 } else { 0.0 };
+            assert!((v - want).abs() < 1e-5, "coefficient {k}: {v}");
         }
-        let proprio = l.read_future_proprio(&t).unwrap().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (a, b) in proprio.iter().zip(&s.future.proprio) {
-            assert!((a - b).abs() < 1e-6);
-        }
-        let v = l.read_value_raw(&t).unwrap().unwrap().to_vec1::<f32>().unwrap()[0];
-        assert!(((v + 1.0) / 2.0 - s.value).abs() < 1e-6);
-        // The condition holds the observation frames only.
-        let c = codec.condition(&s.observation);
-        for t in 0..l.conditioning_frames {
-            assert_eq!(codec.frame(&c, t), codec.frame(&x0, t));
-        }
-        assert!(codec.frame(&c, l.action_frame).iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn vectors_and_frames_land_in_their_slots() {
+        let codec = DctCodec::new(&cfg(2), 8, 2, 16, LatentStats::identity(18)).unwrap();
+        let l = codec.layout().clone();
+        let wrist = codec.encode_image(&image(1));
+        let primary = codec.encode_image(&image(2));
+        let buf = codec.conditioning(&[0.25, -0.5], &wrist, &primary);
+        assert_eq!(codec.frame(&buf, l.wrist_frame.unwrap()), wrist);
+        assert_eq!(codec.frame(&buf, l.primary_frame.unwrap()), primary);
+        let p = codec.frame(&buf, l.proprio_frame.unwrap());
+        assert!(p.iter().enumerate().all(|(i, v)| *v == [0.25, -0.5][i % 2]));
+        assert!(codec.frame(&buf, l.action_frame).iter().all(|&v| v == 0.0));
+        let latents = codec.conditioning_latents(buf, &Device::Cpu).unwrap();
+        assert_eq!(latents.dims(), [1, 18, l.conditioning_frames, 2, 2]);
+        assert!(DctCodec::new(&cfg(2), 8, 1, 16, LatentStats::identity(9)).is_err(), "channel mismatch");
     }
 }
