@@ -26,6 +26,10 @@ fn ablation_writes_the_conventions_json_and_the_plot() {
     ]);
     let out = r.output();
     assert!(r.ok(), "{out}");
+    assert!(
+        out.contains("observations: synthetic camera frames and states (primary 72×72, wrist 72×72; state 8)"),
+        "{out}"
+    );
     let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
     assert_eq!(keys(&j), set(&["model", "size", "device", "dtype", "card", "modes"]));
     assert_eq!(

@@ -34,6 +34,7 @@ fn demo_prints_the_native_and_stateful_table() {
     assert!(stateful.last().unwrap().contains('e'), "{out}");
     assert!(stateful.iter().filter(|c| c.ends_with('%')).count() == 4, "{out}");
     assert!(out.contains("Cosmos Policy (cosmos, tiny: D96-L8 trained"), "the trained tiny model: {out}");
+    assert!(out.contains("observations: the reacher's rendered frames (primary, wrist 32×32)"), "the road: {out}");
     assert!(out.contains("done in"), "{out}");
     assert!(err.is_empty(), "no progress bar or warnings off a terminal: {err}");
 }

@@ -88,8 +88,7 @@ pub use metrics::{
     SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{
-    BranchSample, BranchSpec, FieldSpec, Forecaster, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,
-    TrackSpec, WamModel,
+    BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput, TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
 #[cfg(feature = "faults")]

@@ -174,15 +174,12 @@ pub struct ScoreInput {
     pub delta: Option<Tensor>,
 }
 
-/// ψ supplied by the caller instead of the model's own: the final samples and the current
-/// observation → the predicted next observation (adapters take one with `with_forecaster`).
-pub type Forecaster = Box<dyn Fn(&[BranchSample], &Observation) -> ModelResult<Option<Observation>> + Send>;
-
 /// A World Action Model as the stateful engine drives it.
 ///
-/// Implementations live in the model crates (`crates/<id>/src/stateful.rs`) and delegate the
-/// layer-split calls to their [`wamachine_core::SplitDit`] branches; `branch` is the index into
-/// [`ModelSpec::branches`]. Rules the engine relies on:
+/// Implementations are the per-model adapters (`wamachine-policy`: `CosmosAdapter`,
+/// `FastWamAdapter`, `MotusAdapter`, and the test models of this crate), which delegate the
+/// layer-split calls to the model crates' [`wamachine_core::SplitDit`] branches; `branch` is
+/// the index into [`ModelSpec::branches`]. Rules the engine relies on:
 ///
 /// - `embed`, `blocks` and `output` are the `SplitDit` pieces: running `blocks` over
 ///   `0..q, q..s, s..e, e..L` back to back must equal one `blocks(0..L)` bit for bit.
