@@ -4,7 +4,7 @@
 use serde_json::Value;
 
 /// A config field that is missing or holds the wrong kind of value.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("config field `{path}`: {reason}")]
 pub struct JsonError {
     /// Dotted path from the document root, e.g. `text_config.hidden_size`.
@@ -52,6 +52,24 @@ impl<'a> Json<'a> {
     /// The child `key` if present.
     pub fn optional(&self, key: &str) -> Option<Json<'a>> {
         self.field(key).ok()
+    }
+
+    /// The descendant at the dotted `path` (`a.b` = `field("a")?.field("b")`); missing is an
+    /// error naming the first absent key's path.
+    pub fn nested(&self, path: &str) -> Result<Json<'a>, JsonError> {
+        path.split('.').try_fold(self.clone(), |j, key| j.field(key))
+    }
+
+    /// The elements of a list, element i at the path `…[i]`.
+    pub fn items(&self) -> Result<Vec<Json<'a>>, JsonError> {
+        let list = self.value.as_array().ok_or_else(|| self.invalid("a list"))?;
+        Ok(list.iter().enumerate().map(|(i, value)| Json { value, path: format!("{}[{i}]", self.path) }).collect())
+    }
+
+    /// The entries of an object, each at its dotted path.
+    pub fn entries(&self) -> Result<Vec<(&'a str, Json<'a>)>, JsonError> {
+        let map = self.value.as_object().ok_or_else(|| self.invalid("an object"))?;
+        map.keys().map(|k| Ok((k.as_str(), self.field(k)?))).collect()
     }
 
     /// An error at this value: `expected …, found <value>`.
@@ -108,5 +126,16 @@ mod tests {
             "config field `text_config.theta`: expected a non-negative integer, found 10000.0"
         );
         assert!(t.optional("absent").is_none());
+        // dotted paths, list elements and object entries carry their own paths
+        let root = Json::root(&doc);
+        assert_eq!(root.nested("text_config.ids").unwrap().path(), "text_config.ids");
+        assert_eq!(root.nested("text_config.vision.depth").unwrap_err().path, "text_config.vision");
+        let ids = root.nested("text_config.ids").unwrap().items().unwrap();
+        assert_eq!((ids[1].path(), ids[1].usize()), ("text_config.ids[1]", Ok(2)));
+        let bad = root.nested("text_config.theta").unwrap().items().unwrap_err();
+        assert_eq!(bad.to_string(), "config field `text_config.theta`: expected a list, found 10000.0");
+        let keys: Vec<_> = t.entries().unwrap().into_iter().map(|(k, j)| (k, j.path().to_string())).collect();
+        assert_eq!(keys[0], ("hidden_size", "text_config.hidden_size".to_string()));
+        assert_eq!(keys.len(), 4);
     }
 }

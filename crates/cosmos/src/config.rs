@@ -9,6 +9,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use wamachine_core::json::{Json, JsonError};
 use wamachine_solver::{KarrasConfig, SchedulePrecision};
 
 use crate::libero::Layout;
@@ -20,6 +21,9 @@ pub enum ConfigError {
     Invalid { field: String, reason: String },
     #[error("config field `{field}` is missing")]
     Missing { field: String },
+    /// A golden `config.json` lacks a field or holds one of the wrong type.
+    #[error("config.json: {0}")]
+    Json(#[from] JsonError),
     #[error("model file {path}: {reason}")]
     File { path: String, reason: String },
 }
@@ -271,10 +275,10 @@ impl Config {
     /// embeddings, which are off). Fixed architecture switches must have their one supported
     /// value; unknown arguments are rejected.
     pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
-        let kw = object(json, "constructor_kwargs")?;
-        for (key, value) in kw {
-            let field = format!("constructor_kwargs.{key}");
-            let fixed = match key.as_str() {
+        let root = Json::root(json);
+        let kw = root.field("constructor_kwargs")?;
+        for (key, arg) in kw.entries()? {
+            let fixed = match key {
                 "concat_padding_mask" | "use_adaln_lora" => Some(Value::Bool(true)),
                 "extra_per_block_abs_pos_emb" | "rope_enable_fps_modulation" => Some(Value::Bool(false)),
                 "pos_emb_cls" => Some(Value::from("rope3d")),
@@ -296,30 +300,29 @@ impl Config {
                 | "rope_h_extrapolation_ratio"
                 | "rope_w_extrapolation_ratio"
                 | "rope_t_extrapolation_ratio" => None,
-                _ => return Err(invalid(&field, "unknown constructor argument")),
+                _ => return Err(invalid(arg.path(), "unknown constructor argument")),
             };
             if let Some(want) = fixed {
-                if !same_json(value, &want) {
-                    return Err(invalid(&field, format!("{value} is not supported (only {want})")));
-                }
+                expect(&arg, &want)?;
             }
         }
-        let kw = |key: &str| format!("constructor_kwargs.{key}");
-        let (c, t, h, w) = match usizes(json, "derived.latent_shape_CTHW")?.as_slice() {
+        let usize_arg = |key: &str| kw.field(key)?.usize();
+        let f64_arg = |key: &str| kw.field(key)?.f64();
+        let (c, t, h, w) = match root.nested("derived.latent_shape_CTHW")?.usize_list()?.as_slice() {
             &[c, t, h, w] => (c, t, h, w),
             other => return Err(invalid("derived.latent_shape_CTHW", format!("{other:?} is not [C, T, H, W]"))),
         };
-        let (chunk, dim) = match usizes(json, "readout.action_chunk_shape")?.as_slice() {
+        let (chunk, dim) = match root.nested("readout.action_chunk_shape")?.usize_list()?.as_slice() {
             &[chunk, dim] => (chunk, dim),
             other => return Err(invalid("readout.action_chunk_shape", format!("{other:?} is not [chunk, dim]"))),
         };
-        let readout_frame = usize_at(json, "readout.frame")?;
+        let readout_frame = root.nested("readout.frame")?.usize()?;
         let layout = Layout {
             latent_frames: t,
             latent_height: h,
             latent_width: w,
-            conditioning_frames: usize_at(json, "denoiser_test.num_conditional_frames")?,
-            proprio_frame: optional(json, "denoiser_test.proprio_frame", usize_at)?,
+            conditioning_frames: root.nested("denoiser_test.num_conditional_frames")?.usize()?,
+            proprio_frame: optional(&root, "denoiser_test.proprio_frame", Json::usize)?,
             wrist_frame: None,
             primary_frame: None,
             action_frame: readout_frame,
@@ -331,57 +334,63 @@ impl Config {
             action_dim: dim,
             proprio_dim: Layout::libero().proprio_dim,
         };
+        let sampler = root.field("sampler")?;
         let cfg = Self {
-            in_channels: usize_at(json, &kw("in_channels"))?,
-            out_channels: usize_at(json, &kw("out_channels"))?,
-            patch_spatial: usize_at(json, &kw("patch_spatial"))?,
-            patch_temporal: usize_at(json, &kw("patch_temporal"))?,
-            model_channels: usize_at(json, &kw("model_channels"))?,
-            num_blocks: usize_at(json, &kw("num_blocks"))?,
-            num_heads: usize_at(json, &kw("num_heads"))?,
-            mlp_ratio: f64_at(json, &kw("mlp_ratio"))?,
-            adaln_lora_dim: usize_at(json, &kw("adaln_lora_dim"))?,
-            crossattn_emb_channels: usize_at(json, &kw("crossattn_emb_channels"))?,
-            max_img_h: usize_at(json, &kw("max_img_h"))?,
-            max_img_w: usize_at(json, &kw("max_img_w"))?,
-            max_frames: usize_at(json, &kw("max_frames"))?,
-            rope_t_extrapolation_ratio: f64_at(json, &kw("rope_t_extrapolation_ratio"))?,
-            rope_h_extrapolation_ratio: f64_at(json, &kw("rope_h_extrapolation_ratio"))?,
-            rope_w_extrapolation_ratio: f64_at(json, &kw("rope_w_extrapolation_ratio"))?,
+            in_channels: usize_arg("in_channels")?,
+            out_channels: usize_arg("out_channels")?,
+            patch_spatial: usize_arg("patch_spatial")?,
+            patch_temporal: usize_arg("patch_temporal")?,
+            model_channels: usize_arg("model_channels")?,
+            num_blocks: usize_arg("num_blocks")?,
+            num_heads: usize_arg("num_heads")?,
+            mlp_ratio: f64_arg("mlp_ratio")?,
+            adaln_lora_dim: usize_arg("adaln_lora_dim")?,
+            crossattn_emb_channels: usize_arg("crossattn_emb_channels")?,
+            max_img_h: usize_arg("max_img_h")?,
+            max_img_w: usize_arg("max_img_w")?,
+            max_frames: usize_arg("max_frames")?,
+            rope_t_extrapolation_ratio: f64_arg("rope_t_extrapolation_ratio")?,
+            rope_h_extrapolation_ratio: f64_arg("rope_h_extrapolation_ratio")?,
+            rope_w_extrapolation_ratio: f64_arg("rope_w_extrapolation_ratio")?,
             rope_buffers: RopeBuffers::F32,
             layout,
             sampler: SamplerConfig {
-                sigma_max: f64_at(json, "sampler.sigma_max")?,
-                sigma_min: f64_at(json, "sampler.sigma_min")?,
-                rho: f64_at(json, "sampler.rho")?,
-                num_stages: usize_at(json, "sampler.num_steps")?,
-                noise_seed: u32::try_from(usize_at(json, "sampler.noise_seed")?)
-                    .map_err(|_| invalid("sampler.noise_seed", "does not fit in u32"))?,
+                sigma_max: sampler.field("sigma_max")?.f64()?,
+                sigma_min: sampler.field("sigma_min")?.f64()?,
+                rho: sampler.field("rho")?.f64()?,
+                num_stages: sampler.field("num_steps")?.usize()?,
+                noise_seed: sampler.field("noise_seed")?.u32()?,
             },
         };
         if c != cfg.in_channels {
             return Err(invalid("derived.latent_shape_CTHW", format!("C = {c} but in_channels = {}", cfg.in_channels)));
         }
         cfg.validate()?;
-        cfg.check_golden_settings(json)?;
-        cfg.check_derived(json)?;
+        cfg.check_golden_settings(&root)?;
+        cfg.check_derived(&root)?;
         Ok(cfg)
     }
 
     /// The denoiser and sampler settings this crate implements (spec §4, §5).
-    fn check_golden_settings(&self, json: &Value) -> Result<(), ConfigError> {
-        expect(json, "denoiser.scaling", &Value::from("rectified_flow"))?;
-        expect(json, "denoiser.sigma_data", &Value::from(1.0))?;
-        expect(json, "denoiser.rectified_flow_t_scaling_factor", &Value::from(1.0))?;
-        expect(json, "denoiser.sigma_conditional", &Value::from(0.0))?;
-        expect(json, "denoiser.denoise_replace_gt_frames", &Value::Bool(true))?;
-        expect(json, "sampler.solver_option", &Value::from("2ab"))?;
-        if let Some(calls) = optional(json, "sampler.dit_calls", usize_at)? {
+    fn check_golden_settings(&self, root: &Json) -> Result<(), ConfigError> {
+        for (path, want) in [
+            ("denoiser.scaling", Value::from("rectified_flow")),
+            ("denoiser.sigma_data", Value::from(1.0)),
+            ("denoiser.rectified_flow_t_scaling_factor", Value::from(1.0)),
+            ("denoiser.sigma_conditional", Value::from(0.0)),
+            ("denoiser.denoise_replace_gt_frames", Value::Bool(true)),
+            ("sampler.solver_option", Value::from("2ab")),
+        ] {
+            expect(&root.nested(path)?, &want)?;
+        }
+        if let Some(calls) = optional(root, "sampler.dit_calls", Json::usize)? {
             if calls != self.sampler.num_stages {
                 return Err(invalid("sampler.dit_calls", format!("{calls} ≠ num_steps {}", self.sampler.num_stages)));
             }
         }
-        if let Some(sigmas) = optional(json, "sampler.sigmas", f64s)? {
+        if let Some(sigmas) =
+            optional(root, "sampler.sigmas", |j| j.items()?.iter().map(Json::f64).collect::<Result<Vec<_>, _>>())?
+        {
             let schedule = self.sampler.karras().schedule().map_err(|e| invalid("sampler", e.to_string()))?;
             let ours = &schedule.sigmas()[..self.sampler.num_stages];
             if sigmas.len() != ours.len() || sigmas.iter().zip(ours).any(|(a, b)| !close(*a, *b)) {
@@ -392,7 +401,7 @@ impl Config {
     }
 
     /// Cross-checks the `derived` values a golden config states (those present).
-    fn check_derived(&self, json: &Value) -> Result<(), ConfigError> {
+    fn check_derived(&self, root: &Json) -> Result<(), ConfigError> {
         let rope = self.rope_split();
         let (gt, gh, gw) = self.layout.grid(self);
         let counts = [
@@ -410,13 +419,13 @@ impl Config {
             ("derived.rope.n_freq_w", rope.dim_w / 2),
         ];
         for (field, ours) in counts {
-            if let Some(stated) = optional(json, field, usize_at)? {
+            if let Some(stated) = optional(root, field, Json::usize)? {
                 if stated != ours {
                     return Err(invalid(field, format!("{stated} ≠ {ours} derived from the constructor arguments")));
                 }
             }
         }
-        if let Some(grid) = optional(json, "derived.patch_grid_THW", usizes)? {
+        if let Some(grid) = optional(root, "derived.patch_grid_THW", Json::usize_list)? {
             if grid != [gt, gh, gw] {
                 return Err(invalid("derived.patch_grid_THW", format!("{grid:?} ≠ [{gt}, {gh}, {gw}]")));
             }
@@ -426,16 +435,14 @@ impl Config {
             ("derived.rope.theta_h", rope.theta_h),
             ("derived.rope.theta_w", rope.theta_w),
         ] {
-            if let Some(stated) = optional(json, field, f64_at)? {
+            if let Some(stated) = optional(root, field, Json::f64)? {
                 if !close(stated, ours) {
                     return Err(invalid(field, format!("{stated} ≠ {ours} from 10000·ratio^(dim/(dim−2))")));
                 }
             }
         }
-        if let Some(fps) = optional(json, "derived.rope.fps_modulation", bool_at)? {
-            if fps {
-                return Err(invalid("derived.rope.fps_modulation", "fps modulation is not supported"));
-            }
+        if optional(root, "derived.rope.fps_modulation", Json::bool)? == Some(true) {
+            return Err(invalid("derived.rope.fps_modulation", "fps modulation is not supported"));
         }
         Ok(())
     }
@@ -453,71 +460,21 @@ fn same_json(a: &Value, b: &Value) -> bool {
     }
 }
 
-fn lookup<'a>(json: &'a Value, path: &str) -> Option<&'a Value> {
-    path.split('.').try_fold(json, |v, key| v.get(key))
-}
-
-fn required<'a>(json: &'a Value, path: &str) -> Result<&'a Value, ConfigError> {
-    lookup(json, path).ok_or_else(|| ConfigError::Missing { field: path.to_string() })
-}
-
-fn optional<T>(
-    json: &Value,
+/// The value at the dotted `path` read by `read`, if the path is present.
+fn optional<'a, T>(
+    root: &Json<'a>,
     path: &str,
-    read: impl Fn(&Value, &str) -> Result<T, ConfigError>,
+    read: impl Fn(&Json<'a>) -> Result<T, JsonError>,
 ) -> Result<Option<T>, ConfigError> {
-    match lookup(json, path) {
-        None => Ok(None),
-        Some(_) => read(json, path).map(Some),
-    }
+    Ok(root.nested(path).ok().map(|j| read(&j)).transpose()?)
 }
 
-fn object<'a>(json: &'a Value, path: &str) -> Result<&'a serde_json::Map<String, Value>, ConfigError> {
-    required(json, path)?.as_object().ok_or_else(|| invalid(path, "expected an object"))
-}
-
-fn usize_at(json: &Value, path: &str) -> Result<usize, ConfigError> {
-    let v = required(json, path)?;
-    v.as_u64()
-        .and_then(|n| usize::try_from(n).ok())
-        .ok_or_else(|| invalid(path, format!("{v} is not a non-negative integer")))
-}
-
-fn f64_at(json: &Value, path: &str) -> Result<f64, ConfigError> {
-    let v = required(json, path)?;
-    v.as_f64().ok_or_else(|| invalid(path, format!("{v} is not a number")))
-}
-
-fn bool_at(json: &Value, path: &str) -> Result<bool, ConfigError> {
-    let v = required(json, path)?;
-    v.as_bool().ok_or_else(|| invalid(path, format!("{v} is not a boolean")))
-}
-
-fn usizes(json: &Value, path: &str) -> Result<Vec<usize>, ConfigError> {
-    let v = required(json, path)?;
-    let items = v.as_array().ok_or_else(|| invalid(path, format!("{v} is not an array")))?;
-    items
-        .iter()
-        .map(|x| {
-            x.as_u64()
-                .and_then(|n| usize::try_from(n).ok())
-                .ok_or_else(|| invalid(path, format!("{x} is not a non-negative integer")))
-        })
-        .collect()
-}
-
-fn f64s(json: &Value, path: &str) -> Result<Vec<f64>, ConfigError> {
-    let v = required(json, path)?;
-    let items = v.as_array().ok_or_else(|| invalid(path, format!("{v} is not an array")))?;
-    items.iter().map(|x| x.as_f64().ok_or_else(|| invalid(path, format!("{x} is not a number")))).collect()
-}
-
-fn expect(json: &Value, path: &str, want: &Value) -> Result<(), ConfigError> {
-    let v = required(json, path)?;
-    if same_json(v, want) {
+/// `j` must be `want`, the one supported value.
+fn expect(j: &Json, want: &Value) -> Result<(), ConfigError> {
+    if same_json(j.value(), want) {
         Ok(())
     } else {
-        Err(invalid(path, format!("{v} is not supported (only {want})")))
+        Err(invalid(j.path(), format!("{} is not supported (only {want})", j.value())))
     }
 }
 
@@ -559,7 +516,7 @@ mod tests {
     fn validation_names_the_field() {
         let field_of = |cfg: Config| match cfg.validate().unwrap_err() {
             ConfigError::Invalid { field, .. } | ConfigError::Missing { field } => field,
-            ConfigError::File { path, .. } => path,
+            ConfigError::Json(JsonError { path, .. }) | ConfigError::File { path, .. } => path,
         };
         assert_eq!(field_of(with_heads(2048, 3)), "num_heads");
         assert_eq!(field_of(with_heads(2048, 256)), "num_heads"); // head dim 8 < 12

@@ -5,6 +5,7 @@ mod common;
 
 use common::{golden_json, other_golden_json};
 use serde_json::{json, Value};
+use wamachine_core::json::JsonError;
 use wamachine_cosmos::{Config, ConfigError, Layout, RopeBuffers};
 
 const MODEL_FILE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cosmos.toml");
@@ -12,6 +13,7 @@ const MODEL_FILE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/cosm
 fn field(e: ConfigError) -> String {
     match e {
         ConfigError::Invalid { field, .. } | ConfigError::Missing { field } => field,
+        ConfigError::Json(JsonError { path, .. }) => path,
         ConfigError::File { path, reason } => panic!("file error {path}: {reason}"),
     }
 }

@@ -5,7 +5,8 @@
 //! builds any small config of either architecture from a golden `config.json`. Every
 //! constructor validates, and an error names the offending field (official spelling).
 
-use serde_json::{Map, Value};
+use serde_json::Value;
+use wamachine_core::json::{Json, JsonError};
 
 /// An invalid or incomplete config; `field` is the dotted path of the bad value in the
 /// golden `config.json` (official names, e.g. `constructor.temperal_downsample`).
@@ -13,8 +14,9 @@ use serde_json::{Map, Value};
 pub enum ConfigError {
     #[error("config field `{field}`: {reason}")]
     Invalid { field: String, reason: String },
-    #[error("config field `{field}` is missing")]
-    Missing { field: String },
+    /// A golden `config.json` lacks a field or holds one of the wrong type.
+    #[error("config.json: {0}")]
+    Json(#[from] JsonError),
 }
 
 fn invalid(field: &str, reason: impl Into<String>) -> ConfigError {
@@ -116,17 +118,14 @@ impl Config {
     /// unused (inference), `attn_scales` must be empty for Wan2.1 (the released and golden
     /// value) and is unused by `vae2_2.py`.
     pub fn from_golden_json(json: &Value) -> Result<Self, ConfigError> {
-        let vae = json.get("vae").and_then(Value::as_str).ok_or(ConfigError::Missing { field: "vae".into() })?;
+        let root = Json::root(json);
+        let vae = root.field("vae")?.str()?;
         let version = match (vae.contains("vae2_1"), vae.contains("vae2_2")) {
             (true, false) => Version::Wan21,
             (false, true) => Version::Wan22,
             _ => return Err(invalid("vae", format!("`{vae}` names neither vae2_1.py nor vae2_2.py (exactly one)"))),
         };
-        let ctor = json
-            .get("constructor")
-            .ok_or(ConfigError::Missing { field: "constructor".into() })?
-            .as_object()
-            .ok_or_else(|| invalid("constructor", "not an object"))?;
+        let ctor = root.field("constructor")?;
         let known: &[&str] = match version {
             Version::Wan21 => {
                 &["dim", "z_dim", "dim_mult", "num_res_blocks", "attn_scales", "temperal_downsample", "dropout"]
@@ -142,20 +141,17 @@ impl Config {
                 "dropout",
             ],
         };
-        if let Some(key) = ctor.keys().find(|k| !known.contains(&k.as_str())) {
-            return Err(invalid(&format!("constructor.{key}"), format!("not an argument of {vae}")));
+        if let Some((_, arg)) = ctor.entries()?.into_iter().find(|(k, _)| !known.contains(k)) {
+            return Err(invalid(arg.path(), format!("not an argument of {vae}")));
         }
-        let dim = usize_field(ctor, "dim")?;
+        let dim = ctor.field("dim")?.usize()?;
         let dec_dim = match version {
             Version::Wan21 => dim,
-            Version::Wan22 => usize_field(ctor, "dec_dim")?,
+            Version::Wan22 => ctor.field("dec_dim")?.usize()?,
         };
-        let attn_scales = match ctor.get("attn_scales") {
+        let attn_scales = match ctor.optional("attn_scales") {
             None => Vec::new(),
-            Some(v) => array(v, "constructor.attn_scales")?
-                .iter()
-                .map(|x| number(x, "constructor.attn_scales"))
-                .collect::<Result<Vec<_>, _>>()?,
+            Some(j) => j.items()?.iter().map(Json::f64).collect::<Result<Vec<_>, _>>()?,
         };
         if version == Version::Wan21 && !attn_scales.is_empty() {
             return Err(invalid(
@@ -163,26 +159,18 @@ impl Config {
                 format!("{attn_scales:?}: level attention blocks are not implemented (released and golden value: [])"),
             ));
         }
-        if let Some(v) = ctor.get("dropout") {
-            let p = number(v, "constructor.dropout")?;
+        if let Some(j) = ctor.optional("dropout") {
+            let p = j.f64()?;
             if !(0.0..1.0).contains(&p) {
                 return Err(invalid("constructor.dropout", format!("{p} is not a probability in [0, 1)")));
             }
         }
-        let z_dim = usize_field(ctor, "z_dim")?;
-        let dim_mult = array(required(ctor, "dim_mult")?, "constructor.dim_mult")?
-            .iter()
-            .map(|x| {
-                x.as_u64().map(|u| u as usize).ok_or_else(|| invalid("constructor.dim_mult", "not an unsigned integer"))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let temporal_downsample = array(required(ctor, "temperal_downsample")?, "constructor.temperal_downsample")?
-            .iter()
-            .map(|x| x.as_bool().ok_or_else(|| invalid("constructor.temperal_downsample", "not a bool")))
-            .collect::<Result<Vec<_>, _>>()?;
-        let table = |name: &str| -> Result<Vec<f32>, ConfigError> {
-            let v = json.get(name).ok_or_else(|| ConfigError::Missing { field: name.into() })?;
-            array(v, name)?.iter().map(|x| number(x, name).map(|f| f as f32)).collect()
+        let z_dim = ctor.field("z_dim")?.usize()?;
+        let dim_mult = ctor.field("dim_mult")?.usize_list()?;
+        let temporal_downsample =
+            ctor.field("temperal_downsample")?.items()?.iter().map(Json::bool).collect::<Result<Vec<_>, _>>()?;
+        let table = |name: &str| -> Result<Vec<f32>, JsonError> {
+            root.field(name)?.items()?.iter().map(|x| x.f64().map(|f| f as f32)).collect()
         };
         let cfg = Self {
             version,
@@ -190,7 +178,7 @@ impl Config {
             dec_dim,
             z_dim,
             dim_mult,
-            num_res_blocks: usize_field(ctor, "num_res_blocks")?,
+            num_res_blocks: ctor.field("num_res_blocks")?.usize()?,
             temporal_downsample,
             latent_mean: table("latent_mean")?,
             latent_std: table("latent_std")?,
@@ -350,25 +338,6 @@ impl Config {
     }
 }
 
-fn required<'a>(ctor: &'a Map<String, Value>, key: &str) -> Result<&'a Value, ConfigError> {
-    ctor.get(key).ok_or_else(|| ConfigError::Missing { field: format!("constructor.{key}") })
-}
-
-fn usize_field(ctor: &Map<String, Value>, key: &str) -> Result<usize, ConfigError> {
-    required(ctor, key)?
-        .as_u64()
-        .map(|u| u as usize)
-        .ok_or_else(|| invalid(&format!("constructor.{key}"), "not an unsigned integer"))
-}
-
-fn array<'a>(v: &'a Value, field: &str) -> Result<&'a Vec<Value>, ConfigError> {
-    v.as_array().ok_or_else(|| invalid(field, "not an array"))
-}
-
-fn number(v: &Value, field: &str) -> Result<f64, ConfigError> {
-    v.as_f64().ok_or_else(|| invalid(field, "not a number"))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -406,7 +375,7 @@ mod tests {
             let mut j = base.clone();
             edit(&mut j);
             match Config::from_golden_json(&j).unwrap_err() {
-                ConfigError::Invalid { field, .. } | ConfigError::Missing { field } => field,
+                ConfigError::Invalid { field, .. } | ConfigError::Json(JsonError { path: field, .. }) => field,
             }
         };
         assert_eq!(field_of(&|j| j["vae"] = "vae3".into()), "vae");
