@@ -4,21 +4,21 @@
 
 use std::ops::Range;
 
-use candle_core::{Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
-use wamachine_core::nn::{Activation, KvCache, RopeTable};
+use wamachine_core::nn::{Activation, KvCache, Linear, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
 use crate::block::{Block, BlockDims};
 use crate::cache::PrefillCache;
 use crate::config::ActionConfig;
 use crate::embedding::{Mlp, TimeEmbedding};
-use crate::linear::{Linear, STREAM_DTYPE};
 use crate::model::StepInput;
 use crate::rope::action_rope;
+use crate::STREAM_DTYPE;
 
 /// What the action expert needs that is fixed for a replan: the embedded context and every
 /// layer's cross-attention K/V, the 1-D RoPE table of the chunk, and the video prefill cache.

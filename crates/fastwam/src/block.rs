@@ -6,17 +6,17 @@
 //! accumulates in f32 (candle's fused kernel); RoPE rotates in f32 with f64-derived tables;
 //! the matmuls and attention run in the compute dtype (logits and softmax in f32).
 
-use candle_core::{Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
     attention, column_heads, gated_add, joint_attention, layer_norm_modulate_to, merge_heads, norm_rope_heads,
-    residual_add, split_qkv, Activation, KvCache, LayerNorm, RmsNorm, RopeTable,
+    residual_add, split_qkv, Activation, KvCache, LayerNorm, Linear, RmsNorm, RopeTable,
 };
 
 #[cfg(test)]
 use {candle_core::DType, wamachine_core::nn::split_heads};
 
-use crate::linear::{Linear, STREAM_DTYPE};
+use crate::STREAM_DTYPE;
 
 /// Widths of one expert's blocks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -55,7 +55,7 @@ impl Attention {
     pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
         let (d, a) = (dims.dim, dims.attn_dim());
         Ok(Self {
-            qkv: Linear::stacked(d, a, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
+            qkv: Linear::stacked(d, a, true, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
             o: Linear::new(a, d, vb.pp("o"))?,
             norm_q: RmsNorm::new(a, eps, vb.pp("norm_q"))?,
             norm_k: RmsNorm::new(a, eps, vb.pp("norm_k"))?,

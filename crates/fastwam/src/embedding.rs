@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{timestep_sinusoid, Activation, TimeRows};
+use wamachine_core::nn::{timestep_sinusoid, Activation, Linear, TimeRows};
 
-use crate::linear::{Linear, STREAM_DTYPE};
+use crate::STREAM_DTYPE;
 
 /// `Linear₂(act(Linear₀(x)))` with checkpoint keys `0.*` and `2.*`.
 #[derive(Clone, Debug)]

@@ -11,8 +11,10 @@
 //!   [`postprocess`]: dataset (de)normalisation and gripper handling.
 //! - [`verify()`]: the golden check behind `wamachine verify --model fastwam`.
 //!
-//! Precision: see [`linear`] — matmuls in the load dtype (f32 reference, bf16 speed path),
-//! residual stream, norms, modulation, RoPE tables and solver latents in f32.
+//! Precision: the weights of the matmuls (every linear, the patch embedding) are held in the
+//! compute dtype chosen at load time (f32 reference, bf16 speed path) and each linear casts its
+//! input to it; the residual stream, norms, modulation and time tables, RoPE tables, the model
+//! outputs and the solver latents stay in f32 ([`STREAM_DTYPE`]).
 
 pub mod action;
 mod block;
@@ -20,7 +22,6 @@ pub mod cache;
 pub mod config;
 mod embedding;
 pub mod idm;
-pub mod linear;
 pub mod mask;
 pub mod model;
 pub mod postprocess;
@@ -35,3 +36,6 @@ pub use config::{ActionConfig, Config, ConfigError, SamplerConfig, Sizes, VideoC
 pub use model::{FastWam, StepInput};
 pub use verify::verify;
 pub use video::{VideoCondition, VideoDit, VideoStep};
+
+/// Dtype of the residual stream, the modulation and time tables and the model outputs.
+pub const STREAM_DTYPE: candle_core::DType = candle_core::DType::F32;

@@ -3,15 +3,14 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::checkpoint::{build_strict, Checkpoint, CheckpointError, KeyMap};
-use wamachine_core::nn::RopeTable;
+use wamachine_core::nn::{Linear, RopeTable};
 
 use crate::action::{ActionCondition, ActionDit};
 use crate::cache::PrefillCache;
 use crate::config::Config;
-use crate::linear::Linear;
 use crate::video::{VideoCondition, VideoDit};
 
 /// The per-step input of either branch: the latent entering the step and its timestep t
@@ -36,7 +35,7 @@ pub struct FastWam {
 
 impl FastWam {
     /// Builds the model from `vb` rooted at the payload: `mot.mixtures.{video,action}.*`,
-    /// `proprio_encoder.{weight,bias}`. `vb`'s dtype is the compute dtype (see [`crate::linear`]).
+    /// `proprio_encoder.{weight,bias}`. `vb`'s dtype is the compute dtype (the crate docs' precision rule).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::wrap)?;
         let mixtures = vb.pp("mot").pp("mixtures");

@@ -4,22 +4,22 @@
 
 use std::ops::Range;
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
-use wamachine_core::nn::{layer_norm_modulate, patchify, unpatchify, Activation, KvCache, Patch, RopeTable};
+use wamachine_core::nn::{layer_norm_modulate, patchify, unpatchify, Activation, KvCache, Linear, Patch, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
 use crate::block::{grouped, ungrouped, Block, BlockDims};
 use crate::cache::PrefillCache;
 use crate::config::VideoConfig;
 use crate::embedding::{Mlp, TimeEmbedding};
-use crate::linear::{Linear, STREAM_DTYPE};
 use crate::mask::video_additive_mask;
 use crate::model::StepInput;
 use crate::rope::video_rope;
+use crate::STREAM_DTYPE;
 
 /// `patch_embedding`: Conv3d with kernel = stride = patch, applied as a matmul on patches
 /// flattened in (channel, kt, kh, kw) order (spec §4.1).
@@ -36,7 +36,7 @@ impl PatchEmbedding {
             .get((cfg.hidden_dim, cfg.in_dim, pt, ph, pw), "weight")?
             .reshape((cfg.hidden_dim, cfg.in_dim * pt * ph * pw))?;
         let bias = vb.get(cfg.hidden_dim, "bias")?;
-        Ok(Self { proj: Linear::from_weights(weight, bias), patch: Patch { t: pt, h: ph, w: pw } })
+        Ok(Self { proj: Linear::from_weights(weight, Some(bias)), patch: Patch { t: pt, h: ph, w: pw } })
     }
 
     /// `[B, C, T, H, W]` → tokens `[B, S, D]` (f32), frame-major, then row, then column.

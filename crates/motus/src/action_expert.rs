@@ -3,10 +3,10 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::layer_norm_modulate;
+use wamachine_core::nn::{layer_norm_modulate, Linear};
 
 use crate::config::Config;
-use crate::nn::{Ffn, HeadSpace, Linear, Mlp3, TimeCond, TimeEmbedding};
+use crate::nn::{Ffn, HeadSpace, Mlp3, TimeCond, TimeEmbedding};
 
 /// `action_expert`.
 #[derive(Clone, Debug)]

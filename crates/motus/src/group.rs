@@ -88,7 +88,7 @@ impl CoupledGroup<'_> {
         let ma = modulation6(&self.action.modulation, ctx.action())?;
         // spec §5 step 1 (pre-norms)
         // sub-layer inputs straight in the GEMM dtype (the linears would cast them)
-        let wdt = self.video.self_attn.o.weight().dtype();
+        let wdt = self.video.self_attn.o.dtype();
         let xv = layer_norm_modulate_to(&h.video, &mv[0], &mv[1], eps_v, wdt)?;
         let xa = layer_norm_modulate_to(&h.action, &ma[0], &ma[1], eps_a, wdt)?;
         let xu = layer_norm(&h.und, eps_u)?;

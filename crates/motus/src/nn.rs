@@ -1,6 +1,5 @@
-//! Blocks shared by the three Motus experts: linear layers with the autocast rule, the
-//! `mlp3x_silu` encoders, the GELU FFN, the Wan-style time embedding and the projection of an
-//! expert into the joint-attention head space.
+//! Blocks shared by the three Motus experts: the `mlp3x_silu` encoders, the GELU FFN, the
+//! Wan-style time embedding and the projection of an expert into the joint-attention head space.
 //!
 //! Precision (spec §7.1): a [`Linear`] casts its input to its weight dtype, so with bf16 weights
 //! every GEMM takes bf16 inputs and returns bf16 (CUDA autocast); modules the official run keeps
@@ -9,52 +8,7 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{timestep_sinusoid, Activation, RmsNorm, TimeRows};
-
-/// `y = x Wᵀ + b` with `x` cast to the weight dtype first.
-#[derive(Clone, Debug)]
-pub(crate) struct Linear {
-    inner: candle_nn::Linear,
-}
-
-impl Linear {
-    /// `weight` `[out, in]` and `bias` `[out]`.
-    pub(crate) fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { inner: candle_nn::linear(in_dim, out_dim, vb)? })
-    }
-
-    /// `weight` `[out, in]` only.
-    pub(crate) fn no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { inner: candle_nn::linear_no_bias(in_dim, out_dim, vb)? })
-    }
-
-    /// The linears under `vbs` (each `weight [out, in]`, `bias [out]`) stacked into one
-    /// `[Σ out, in]` ([`wamachine_core::nn::linear::stacked`]): one GEMM for q/k/v.
-    pub(crate) fn stacked(in_dim: usize, out_dim: usize, vbs: &[VarBuilder]) -> Result<Self> {
-        let parts = vbs.iter().map(|vb| candle_nn::linear(in_dim, out_dim, vb.clone())).collect::<Result<Vec<_>>>()?;
-        Ok(Self { inner: wamachine_core::nn::linear::stacked(&parts)? })
-    }
-
-    pub(crate) fn weight(&self) -> &Tensor {
-        self.inner.weight()
-    }
-}
-
-impl Linear {
-    /// `act(x Wᵀ + b)`, bias and activation fused on CUDA.
-    pub(crate) fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        let w = self.inner.weight();
-        wamachine_core::nn::linear_act(&x.to_dtype(w.dtype())?, w, self.inner.bias(), Some(act))
-    }
-}
-
-impl Module for Linear {
-    /// [`wamachine_core::nn::linear`]: candle-nn's linear on the CPU, a fused bias add on CUDA.
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let w = self.inner.weight();
-        wamachine_core::nn::linear(&x.to_dtype(w.dtype())?, w, self.inner.bias())
-    }
-}
+use wamachine_core::nn::{timestep_sinusoid, Activation, Linear, RmsNorm, TimeRows};
 
 /// `mlp3(x) = L3(SiLU(L2(SiLU(L1(x)))))`, keys `.0`, `.2`, `.4` (spec §4; state/action
 /// encoders and the VLM adapter).
@@ -156,7 +110,7 @@ impl TimeEmbedding {
     }
 
     fn compute(&self, t: f64) -> Result<TimeCond> {
-        let device = self.l0.weight().device();
+        let device = self.l0.device();
         let t = Tensor::new(&[t], device)?;
         let sin = timestep_sinusoid(&t, self.freq_dim / 2, 10000.0, DType::F64)?;
         let e = self.l2.forward(&self.l0.forward(&sin)?.silu()?)?;

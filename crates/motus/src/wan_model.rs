@@ -5,12 +5,12 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::{
     layer_norm_modulate, merge_heads, norm_rope_heads, patchify, split_heads_lazy, split_qkv, unpatchify, Activation,
-    KvCache, LayerNorm, Patch, RmsNorm, RopeTable,
+    KvCache, LayerNorm, Linear, Patch, RmsNorm, RopeTable,
 };
 
 use crate::config::Config;
 use crate::group::{Probe, Tap};
-use crate::nn::{Linear, TimeCond, TimeEmbedding};
+use crate::nn::{TimeCond, TimeEmbedding};
 
 /// `video_model.wan_model`: embeddings, 30 blocks and the head.
 #[derive(Clone, Debug)]
@@ -161,7 +161,7 @@ impl SelfAttention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let (d, eps) = (cfg.video.dim, cfg.video.eps);
         Ok(Self {
-            qkv: Linear::stacked(d, d, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
+            qkv: Linear::stacked(d, d, true, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
             o: Linear::new(d, d, vb.pp("o"))?,
             norm_q: RmsNorm::new(d, eps, vb.pp("norm_q"))?,
             norm_k: RmsNorm::new(d, eps, vb.pp("norm_k"))?,
@@ -208,7 +208,7 @@ impl CrossAttention {
 
     /// The compute dtype (of the projections' weights).
     pub(crate) fn dtype(&self) -> DType {
-        self.q.weight().dtype()
+        self.q.dtype()
     }
 
     /// `k = split(RMS(W_k C + b))`, `v = split(W_v C + b)` `[B, heads, text_len, d]`: invariant

@@ -26,7 +26,7 @@ pub use attention::{
     attention, column_heads, joint_attention, merge_heads, norm_rope_heads, split_heads, split_heads_lazy, split_qkv,
     KvCache,
 };
-pub use linear::{linear, linear_act};
+pub use linear::{linear, linear_act, Combined, Linear};
 pub use norm::{layer_norm, LayerNorm, RmsNorm};
 pub use patch::{patchify, unpatchify, Patch};
 pub use rope::{RopeAxis, RopeFreqs, RopePairing, RopeTable};

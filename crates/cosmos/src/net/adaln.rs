@@ -3,10 +3,10 @@
 //! 3L of them run as one GEMM (the stacked `V`s) and one batched GEMM (the `U`s) per forward,
 //! instead of 6L small GEMMs inside the blocks.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
+use wamachine_core::nn::{Combined, Linear};
 
-use super::{Combined, Linear};
 use crate::config::Config;
 
 /// The sub-layers of a block, in table order.
@@ -27,7 +27,7 @@ impl AdaLnTable {
     pub(crate) fn new(cfg: &Config, blocks: VarBuilder) -> Result<Self> {
         let (d, r) = (cfg.model_channels, cfg.adaln_lora_dim);
         let vbs: Vec<VarBuilder> = (0..cfg.num_blocks).flat_map(|l| SUBLAYERS.map(|s| blocks.pp(l).pp(s))).collect();
-        let down = Linear::stacked(d, r, &vbs.iter().map(|vb| vb.pp("1")).collect::<Vec<_>>())?;
+        let down = Linear::stacked(d, r, false, &vbs.iter().map(|vb| vb.pp("1")).collect::<Vec<_>>())?;
         let ups = vbs.iter().map(|vb| vb.pp("2").get((3 * d, r), "weight")).collect::<Result<Vec<_>>>()?;
         let up_t = Combined::new(ups, |u| Tensor::stack(u, 0)?.transpose(1, 2)?.contiguous())?;
         Ok(Self { down, up_t, rank: r })

@@ -1,10 +1,12 @@
 //! `self_attn` / `cross_attn`: attention with per-head q/k RMSNorm (spec §3.2).
 
-use candle_core::{Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{attention, merge_heads, norm_rope_heads, split_heads_lazy, split_qkv, KvCache, RopeTable};
+use wamachine_core::nn::{
+    attention, merge_heads, norm_rope_heads, split_heads_lazy, split_qkv, KvCache, Linear, RopeTable,
+};
 
-use super::{Linear, RmsNormF32};
+use super::RmsNormF32;
 use crate::config::Config;
 
 /// The q/k/v projections (bias-free), by what they read.
@@ -34,7 +36,7 @@ impl Attention {
     /// Self-attention: queries, keys and values from the D-wide hidden state.
     pub(crate) fn self_attention(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let d = cfg.model_channels;
-        let qkv = Linear::stacked(d, d, &[vb.pp("q_proj"), vb.pp("k_proj"), vb.pp("v_proj")])?;
+        let qkv = Linear::stacked(d, d, false, &[vb.pp("q_proj"), vb.pp("k_proj"), vb.pp("v_proj")])?;
         Self::new(cfg, Projections::Stacked(qkv), vb)
     }
 
@@ -43,9 +45,9 @@ impl Attention {
     pub(crate) fn cross_attention(cfg: &Config, context_dim: usize, vb: VarBuilder) -> Result<Self> {
         let d = cfg.model_channels;
         let proj = Projections::Split {
-            q: Linear::new(d, d, vb.pp("q_proj"))?,
-            k: Linear::new(context_dim, d, vb.pp("k_proj"))?,
-            v: Linear::new(context_dim, d, vb.pp("v_proj"))?,
+            q: Linear::no_bias(d, d, vb.pp("q_proj"))?,
+            k: Linear::no_bias(context_dim, d, vb.pp("k_proj"))?,
+            v: Linear::no_bias(context_dim, d, vb.pp("v_proj"))?,
         };
         Self::new(cfg, proj, vb)
     }
@@ -56,7 +58,7 @@ impl Attention {
             proj,
             q_norm: RmsNormF32::new(head_dim, vb.pp("q_norm"))?,
             k_norm: RmsNormF32::new(head_dim, vb.pp("k_norm"))?,
-            output_proj: Linear::new(d, d, vb.pp("output_proj"))?,
+            output_proj: Linear::no_bias(d, d, vb.pp("output_proj"))?,
             heads: cfg.num_heads,
             scale: 1.0 / (head_dim as f64).sqrt(),
         })

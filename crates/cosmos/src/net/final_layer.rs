@@ -1,11 +1,11 @@
 //! `final_layer`: LayerNorm + AdaLN (shift, scale) + linear to the patch outputs (spec §3.3).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::layer_norm_modulate;
+use wamachine_core::nn::{layer_norm_modulate, Linear};
 
 use super::t_embedder::TimeEmbedding;
-use super::{Linear, EPS};
+use super::EPS;
 use crate::config::Config;
 
 /// `adaln_modulation`: `Sequential(SiLU, Linear(D→r), Linear(r→2D))` (index 0 has no
@@ -20,7 +20,7 @@ struct AdaLnModulation {
 impl AdaLnModulation {
     fn new(cfg: &Config, chunks: usize, vb: VarBuilder) -> Result<Self> {
         let (d, r) = (cfg.model_channels, cfg.adaln_lora_dim);
-        Ok(Self { down: Linear::new(d, r, vb.pp("1"))?, up: Linear::new(r, chunks * d, vb.pp("2"))? })
+        Ok(Self { down: Linear::no_bias(d, r, vb.pp("1"))?, up: Linear::no_bias(r, chunks * d, vb.pp("2"))? })
     }
 
     /// `U·(V·SiLU(e))` `[B, T, k·D]`, before the AdaLN-LoRA term is added.
@@ -44,7 +44,7 @@ pub(crate) struct FinalLayer {
 impl FinalLayer {
     pub(crate) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            linear: Linear::new(cfg.model_channels, cfg.patch_out_features(), vb.pp("linear"))?,
+            linear: Linear::no_bias(cfg.model_channels, cfg.patch_out_features(), vb.pp("linear"))?,
             adaln_modulation: AdaLnModulation::new(cfg, 2, vb.pp("adaln_modulation"))?,
         })
     }

@@ -2,9 +2,8 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::Activation;
+use wamachine_core::nn::{Activation, Linear};
 
-use super::Linear;
 use crate::config::Config;
 
 #[derive(Clone, Debug)]
@@ -16,7 +15,10 @@ pub(crate) struct Mlp {
 impl Mlp {
     pub(crate) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let (d, hidden) = (cfg.model_channels, cfg.mlp_hidden());
-        Ok(Self { layer1: Linear::new(d, hidden, vb.pp("layer1"))?, layer2: Linear::new(hidden, d, vb.pp("layer2"))? })
+        Ok(Self {
+            layer1: Linear::no_bias(d, hidden, vb.pp("layer1"))?,
+            layer2: Linear::no_bias(hidden, d, vb.pp("layer2"))?,
+        })
     }
 
     pub(crate) fn forward(&self, y: &Tensor) -> Result<Tensor> {

@@ -43,63 +43,6 @@ use x_embedder::{patch, PatchEmbed};
 /// eps of every LayerNorm and RMSNorm (spec §3.5).
 const EPS: f64 = 1e-6;
 
-/// Tensors combined into one for a fused op (stacked projection weights).
-#[derive(Clone, Debug)]
-pub(crate) enum Combined {
-    /// Loaded weights, combined once.
-    Once(Tensor),
-    /// Trainable parts (candle `Var`s, which an optimizer updates in place), combined at every
-    /// use: the fused op sees their current values and the gradients reach each part.
-    PerUse(Vec<Tensor>, fn(&[Tensor]) -> Result<Tensor>),
-}
-
-impl Combined {
-    pub(crate) fn new(parts: Vec<Tensor>, combine: fn(&[Tensor]) -> Result<Tensor>) -> Result<Self> {
-        if parts.iter().any(Tensor::is_variable) {
-            return Ok(Self::PerUse(parts, combine));
-        }
-        Ok(Self::Once(combine(&parts)?))
-    }
-
-    pub(crate) fn get(&self) -> Result<Tensor> {
-        match self {
-            Self::Once(t) => Ok(t.clone()),
-            Self::PerUse(parts, combine) => combine(parts),
-        }
-    }
-}
-
-/// Bias-free `y = x·Wᵀ` over the last dim of a tensor of any rank (`W` `[out, in]`).
-#[derive(Clone, Debug)]
-pub(crate) struct Linear {
-    weight: Combined,
-}
-
-impl Linear {
-    pub(crate) fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Self::stacked(in_dim, out_dim, &[vb])
-    }
-
-    /// The linears under `vbs` (each `weight [out, in]`) stacked into one `[Σ out, in]`: one
-    /// GEMM for projections of the same input (q/k/v).
-    pub(crate) fn stacked(in_dim: usize, out_dim: usize, vbs: &[VarBuilder]) -> Result<Self> {
-        let parts = vbs.iter().map(|vb| vb.get((out_dim, in_dim), "weight")).collect::<Result<Vec<_>>>()?;
-        let cat = |p: &[Tensor]| if p.len() == 1 { Ok(p[0].clone()) } else { Tensor::cat(p, 0) };
-        Ok(Self { weight: Combined::new(parts, cat)? })
-    }
-
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let _p = wamachine_core::profile::scope(wamachine_core::profile::Op::Linear, x);
-        let weight = self.weight.get()?;
-        let mut dims = x.dims().to_vec();
-        let in_dim = dims.pop().unwrap_or(1);
-        let rows = dims.iter().product::<usize>();
-        let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
-        dims.push(weight.dim(0)?);
-        y.reshape(dims)
-    }
-}
-
 /// RMSNorm computed in f32 whatever the activation dtype, cast back (TransformerEngine's
 /// RMSNorm, spec §3.6); the weight is held in f32 (exactly the values of the loaded dtype).
 #[derive(Clone, Debug)]
@@ -439,31 +382,5 @@ mod tests {
         let x = Tensor::arange(0f32, 6., &Device::Cpu).unwrap().reshape((1, 1, 2, 3)).unwrap();
         let y = resize_nearest(&x, 2, 2).unwrap();
         assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![0., 1., 3., 4.]);
-    }
-
-    #[test]
-    fn linear_over_any_rank() {
-        let d = &Device::Cpu;
-        let w = Tensor::new(&[[1f32, 0.], [1., 1.], [0., 2.]], d).unwrap();
-        let lin =
-            Linear::new(2, 3, VarBuilder::from_tensors([("weight".to_string(), w)].into(), DType::F32, d)).unwrap();
-        let x = Tensor::new(&[1f32, 2., 3., 4.], d).unwrap().reshape((2, 1, 1, 1, 2)).unwrap();
-        let y = lin.forward(&x).unwrap();
-        assert_eq!(y.dims(), &[2, 1, 1, 1, 3]);
-        assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1., 3., 4., 3., 7., 8.]);
-    }
-
-    /// A stack of trainable weights sees their updates (an optimizer sets `Var`s in place).
-    #[test]
-    fn stacked_vars_are_read_at_every_forward() {
-        let d = &Device::Cpu;
-        let varmap = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, d);
-        let lin = Linear::stacked(2, 1, &[vb.pp("a"), vb.pp("b")]).unwrap();
-        for (name, w) in [("a.weight", [[1f32, 0.]]), ("b.weight", [[0f32, 3.]])] {
-            varmap.data().lock().unwrap()[name].set(&Tensor::new(&w, d).unwrap()).unwrap();
-        }
-        let y = lin.forward(&Tensor::new(&[[2f32, 1.]], d).unwrap()).unwrap();
-        assert_eq!(y.to_vec2::<f32>().unwrap(), vec![vec![2., 3.]]);
     }
 }

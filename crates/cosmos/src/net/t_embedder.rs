@@ -1,10 +1,10 @@
 //! `t_embedder` + `t_embedding_norm`: per-frame timestep embedding (spec §3.1 step 4).
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{sinusoid, timestep_frequencies};
+use wamachine_core::nn::{sinusoid, timestep_frequencies, Linear};
 
-use super::{Linear, RmsNormF32};
+use super::RmsNormF32;
 use crate::config::Config;
 
 /// Sinusoid base (spec §3.5).
@@ -25,8 +25,8 @@ impl TimestepEmbedder {
         let d = cfg.model_channels;
         let vb = vb.pp("1");
         Ok(Self {
-            linear_1: Linear::new(d, d, vb.pp("linear_1"))?,
-            linear_2: Linear::new(d, 3 * d, vb.pp("linear_2"))?,
+            linear_1: Linear::no_bias(d, d, vb.pp("linear_1"))?,
+            linear_2: Linear::no_bias(d, 3 * d, vb.pp("linear_2"))?,
             freqs: timestep_frequencies(d / 2, BASE, DType::F32, vb.device())?,
         })
     }

@@ -1,10 +1,9 @@
 //! `x_embedder`: 1×2×2 patchify (channel slowest) + bias-free linear (spec §3.1 steps 2–3).
 
-use candle_core::{Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{patchify, Patch};
+use wamachine_core::nn::{patchify, Linear, Patch};
 
-use super::Linear;
 use crate::config::Config;
 
 /// `PatchEmbed`: `Sequential(Rearrange, Linear)`, so the linear is `proj.1`.
@@ -16,7 +15,7 @@ pub(crate) struct PatchEmbed {
 
 impl PatchEmbed {
     pub(crate) fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let proj = Linear::new(cfg.patch_in_features(), cfg.model_channels, vb.pp("proj").pp("1"))?;
+        let proj = Linear::no_bias(cfg.patch_in_features(), cfg.model_channels, vb.pp("proj").pp("1"))?;
         Ok(Self { proj, patch: patch(cfg) })
     }
 
