@@ -4,7 +4,8 @@
 //! - [`checkpoint`]: safetensors / torch-pickle loading, key mapping, strict VarBuilder backends.
 //! - [`split`], [`hidden`], [`dit`]: the layer-split contract (`embed`, `blocks(h, a..b)`,
 //!   `output`) and the per-stream hidden state Residual Rescaling works on.
-//! - [`nn`]: norms, activations, AdaLN modulation, timestep sinusoid, RoPE, attention, patchify.
+//! - [`nn`]: the linear layer, norms, activations, AdaLN modulation, timestep sinusoid, RoPE,
+//!   attention, patchify, and the Wan2.x DiT modules built from them ([`nn::wan`]).
 //! - [`golden`]: comparison of computed tensors with the official-code golden vectors;
 //!   [`json`]: typed config reads whose errors name the field.
 //! - [`layout`]: memory order of strided views; [`device`]: `cpu` / `cuda[:N]` device selection; [`profile`]: op-level GPU time breakdown;

@@ -9,13 +9,12 @@ use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
+use wamachine_core::nn::wan::{Block, BlockDims, Mlp, TimeEmbedding};
 use wamachine_core::nn::{Activation, KvCache, Linear, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
-use crate::block::{Block, BlockDims};
 use crate::cache::PrefillCache;
 use crate::config::ActionConfig;
-use crate::embedding::{Mlp, TimeEmbedding};
 use crate::model::StepInput;
 use crate::rope::action_rope;
 use crate::STREAM_DTYPE;
@@ -147,7 +146,7 @@ impl ActionDit {
         Ok(Self {
             action_encoder: Linear::new(cfg.action_dim, cfg.hidden_dim, vb.pp("action_encoder"))?,
             text_embedding: Mlp::new(cfg.text_dim, cfg.hidden_dim, Activation::GeluTanh, vb.pp("text_embedding"))?,
-            time: TimeEmbedding::new(cfg.freq_dim, cfg.hidden_dim, &vb)?,
+            time: TimeEmbedding::new(cfg.freq_dim, cfg.hidden_dim, vb.clone())?,
             blocks,
             head: Linear::new(cfg.hidden_dim, cfg.action_dim, vb.pp("head"))?,
             cfg: cfg.clone(),
@@ -172,7 +171,7 @@ impl ActionDit {
             candle_core::bail!("action RoPE table has {pairs} pairs, the head dim is {}", self.cfg.head_dim);
         }
         let c = self.text_embedding.forward(context)?;
-        let cross: Vec<KvCache> = self.blocks.iter().map(|b| b.cross_attn.context_kv(&c)).collect::<Result<_>>()?;
+        let cross: Vec<KvCache> = self.blocks.iter().map(|b| b.cross_attn().context_kv(&c)).collect::<Result<_>>()?;
         check_prefill(&prefill, self.blocks.len(), cross.first().map(|kv| &kv.k))?;
         Ok(ActionCondition { context: c, cross, rope: rope.clone(), prefill })
     }
@@ -202,8 +201,9 @@ impl SplitDit for ActionDit {
             );
         }
         let h = self.action_encoder.forward(&input.latent)?.to_dtype(STREAM_DTYPE)?;
-        let (e, m) = self.time.forward(&[input.t], input.latent.device())?;
-        Ok((Hidden::single(Stream::Action, h), ActionStep { e, m }))
+        let time = self.time.forward(&[input.t])?;
+        let step = ActionStep { e: time.embedding().clone(), m: time.projection().clone() };
+        Ok((Hidden::single(Stream::Action, h), step))
     }
 
     /// Blocks with keys `[K̃_ℓ ; k̃_a]`, values `[Ṽ_ℓ ; v_a]`, all visible (spec §4.4).

@@ -17,10 +17,8 @@
 //! outputs and the solver latents stay in f32 ([`STREAM_DTYPE`]).
 
 pub mod action;
-mod block;
 pub mod cache;
 pub mod config;
-mod embedding;
 pub mod idm;
 pub mod mask;
 pub mod model;

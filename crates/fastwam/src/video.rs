@@ -9,70 +9,16 @@ use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
-use wamachine_core::nn::{layer_norm_modulate, patchify, unpatchify, Activation, KvCache, Linear, Patch, RopeTable};
+use wamachine_core::nn::wan::{Block, BlockDims, Head, Mlp, PatchEmbedding, TimeEmbedding};
+use wamachine_core::nn::{unpatchify, Activation, KvCache, Patch, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
-use crate::block::{grouped, ungrouped, Block, BlockDims};
 use crate::cache::PrefillCache;
 use crate::config::VideoConfig;
-use crate::embedding::{Mlp, TimeEmbedding};
 use crate::mask::video_additive_mask;
 use crate::model::StepInput;
 use crate::rope::video_rope;
 use crate::STREAM_DTYPE;
-
-/// `patch_embedding`: Conv3d with kernel = stride = patch, applied as a matmul on patches
-/// flattened in (channel, kt, kh, kw) order (spec §4.1).
-#[derive(Clone, Debug)]
-struct PatchEmbedding {
-    proj: Linear,
-    patch: Patch,
-}
-
-impl PatchEmbedding {
-    fn new(cfg: &VideoConfig, vb: VarBuilder) -> Result<Self> {
-        let [pt, ph, pw] = cfg.patch_size;
-        let weight = vb
-            .get((cfg.hidden_dim, cfg.in_dim, pt, ph, pw), "weight")?
-            .reshape((cfg.hidden_dim, cfg.in_dim * pt * ph * pw))?;
-        let bias = vb.get(cfg.hidden_dim, "bias")?;
-        Ok(Self { proj: Linear::from_weights(weight, Some(bias)), patch: Patch { t: pt, h: ph, w: pw } })
-    }
-
-    /// `[B, C, T, H, W]` → tokens `[B, S, D]` (f32), frame-major, then row, then column.
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let p = patchify(&x.to_dtype(self.proj.dtype())?, self.patch)?;
-        let (b, f, h, w, n) = p.dims5()?;
-        self.proj.forward(&p.reshape((b, f * h * w, n))?)?.to_dtype(STREAM_DTYPE)
-    }
-}
-
-/// `head`: `o = head.head(LN(h) ⊙ (1 + c) + s)` with `(s, c) = head.modulation + e` (spec §4.1).
-#[derive(Clone, Debug)]
-struct Head {
-    /// `[2, D]` (row 0 shift, row 1 scale), f32.
-    modulation: Tensor,
-    head: Linear,
-    eps: f64,
-}
-
-impl Head {
-    fn new(cfg: &VideoConfig, vb: VarBuilder) -> Result<Self> {
-        let modulation =
-            vb.to_dtype(STREAM_DTYPE).get((1, 2, cfg.hidden_dim), "modulation")?.reshape((2, cfg.hidden_dim))?;
-        let head = Linear::new(cfg.hidden_dim, cfg.out_dim * cfg.patch_volume(), vb.pp("head"))?;
-        Ok(Self { modulation, head, eps: cfg.eps })
-    }
-
-    /// `h [B, S, D]`, `e [F, D]` one time-embedding row per frame → `[B, S, pt·ph·pw·C]` (f32).
-    fn forward(&self, h: &Tensor, e: &Tensor) -> Result<Tensor> {
-        let frames = e.dim(0)?;
-        let m = e.unsqueeze(1)?.broadcast_add(&self.modulation)?;
-        let (shift, scale) = (m.narrow(1, 0, 1)?.unsqueeze(0)?, m.narrow(1, 1, 1)?.unsqueeze(0)?);
-        let x = ungrouped(&layer_norm_modulate(&grouped(h, frames)?, &shift, &scale, self.eps)?)?;
-        self.head.forward(&x)?.to_dtype(STREAM_DTYPE)
-    }
-}
 
 /// What the video expert needs that is fixed for a replan: the embedded context and every
 /// layer's cross-attention K/V, the 3-D RoPE table and first-frame-causal mask of the latent
@@ -236,12 +182,14 @@ impl VideoDit {
             BlockDims { dim: cfg.hidden_dim, heads: cfg.num_heads, head_dim: cfg.head_dim, ffn_dim: cfg.ffn_dim };
         let blocks =
             (0..cfg.num_layers).map(|i| Block::new(&dims, cfg.eps, vb.pp("blocks").pp(i))).collect::<Result<_>>()?;
+        let [t, h, w] = cfg.patch_size;
+        let patch = Patch { t, h, w };
         Ok(Self {
-            patch_embedding: PatchEmbedding::new(cfg, vb.pp("patch_embedding"))?,
+            patch_embedding: PatchEmbedding::new(cfg.in_dim, cfg.hidden_dim, patch, vb.pp("patch_embedding"))?,
             text_embedding: Mlp::new(cfg.text_dim, cfg.hidden_dim, Activation::GeluTanh, vb.pp("text_embedding"))?,
-            time: TimeEmbedding::new(cfg.freq_dim, cfg.hidden_dim, &vb)?,
+            time: TimeEmbedding::new(cfg.freq_dim, cfg.hidden_dim, vb.clone())?,
             blocks,
-            head: Head::new(cfg, vb.pp("head"))?,
+            head: Head::new(cfg.hidden_dim, cfg.out_dim * cfg.patch_volume(), cfg.eps, "head", vb.pp("head"))?,
             cfg: cfg.clone(),
         })
     }
@@ -253,11 +201,11 @@ impl VideoDit {
     /// The replan condition for `context [B, L, text_dim]` and latents of size `(T, H, W)`.
     pub fn condition(&self, context: &Tensor, latent: (usize, usize, usize)) -> Result<VideoCondition> {
         let device = context.device();
-        let grid = self.patch_embedding.patch.grid(latent.0, latent.1, latent.2)?;
+        let grid = self.patch_embedding.patch().grid(latent.0, latent.1, latent.2)?;
         let c = self.text_embedding.forward(context)?;
-        let cross = self.blocks.iter().map(|b| b.cross_attn.context_kv(&c)).collect::<Result<_>>()?;
+        let cross = self.blocks.iter().map(|b| b.cross_attn().context_kv(&c)).collect::<Result<_>>()?;
         let tokens = grid.0 * grid.1 * grid.2;
-        let (e0, m0) = self.time.forward(&[0.0], device)?;
+        let t0 = self.time.forward(&[0.0])?;
         Ok(VideoCondition {
             context: c,
             cross,
@@ -265,15 +213,20 @@ impl VideoDit {
             mask: video_additive_mask(tokens, grid.1 * grid.2, device)?,
             latent,
             grid,
-            e0,
-            m0,
+            e0: t0.embedding().clone(),
+            m0: t0.projection().clone(),
         })
     }
 
     /// The per-frame time rows of a forward at timestep `t` (frame 0 at t = 0).
-    fn step(&self, t: f64, cond: &VideoCondition, device: &Device) -> Result<VideoStep> {
+    fn step(&self, t: f64, cond: &VideoCondition) -> Result<VideoStep> {
         let frames = cond.grid.0;
-        let (et, mt) = if t == 0.0 { (cond.e0.clone(), cond.m0.clone()) } else { self.time.forward(&[t], device)? };
+        let (et, mt) = if t == 0.0 {
+            (cond.e0.clone(), cond.m0.clone())
+        } else {
+            let time = self.time.forward(&[t])?;
+            (time.embedding().clone(), time.projection().clone())
+        };
         let d = self.cfg.hidden_dim;
         let (e, m) = if frames == 1 {
             (cond.e0.clone(), cond.m0.clone())
@@ -323,7 +276,7 @@ impl VideoDit {
 
     /// Head output per token `[B, S, pt·ph·pw·C]` (channel fastest), before unpatchify.
     pub fn head_tokens(&self, h: &Hidden, step: &VideoStep) -> Result<Tensor> {
-        self.head.forward(h.get(Stream::Video)?, &step.e)
+        self.head.forward(h.get(Stream::Video)?, &step.e)?.to_dtype(STREAM_DTYPE)
     }
 
     /// The prefill (spec §4.4): the video expert at t = 0 on every token of the final video
@@ -384,7 +337,7 @@ impl SplitDit for VideoDit {
             );
         }
         let tokens = self.patch_embedding.forward(&input.latent)?;
-        Ok((Hidden::single(Stream::Video, tokens), self.step(input.t, cond, input.latent.device())?))
+        Ok((Hidden::single(Stream::Video, tokens), self.step(input.t, cond)?))
     }
 
     fn blocks(&self, h: Hidden, layers: Range<usize>, step: &VideoStep, cond: &VideoCondition) -> Result<Hidden> {
@@ -396,95 +349,6 @@ impl SplitDit for VideoDit {
         let o = self.head_tokens(&h, step)?;
         let (b, _, n) = o.dims3()?;
         let (f, gh, gw) = cond.grid;
-        unpatchify(&o.reshape((b, f, gh, gw, n))?, self.patch_embedding.patch, self.cfg.out_dim)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::DType;
-    use std::collections::HashMap;
-
-    fn t(n: usize, shape: &[usize], salt: f64) -> Tensor {
-        let v: Vec<f32> = (0..n).map(|i| ((i as f64 * 0.37 + salt).sin()) as f32).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
-
-    fn cfg() -> VideoConfig {
-        VideoConfig {
-            num_layers: 1,
-            hidden_dim: 3,
-            num_heads: 1,
-            head_dim: 6,
-            ffn_dim: 4,
-            freq_dim: 4,
-            text_dim: 2,
-            in_dim: 2,
-            out_dim: 2,
-            patch_size: [1, 2, 2],
-            eps: 1e-6,
-        }
-    }
-
-    #[test]
-    fn patch_embedding_is_the_strided_conv() {
-        // token (f, i, j) = W · vec(x[:, f, 2i:2i+2, 2j:2j+2]) + b, flattened (c, kt, kh, kw)
-        let (w, b, x) = (t(3 * 8, &[3, 2, 1, 2, 2], 0.1), t(3, &[3], 0.2), t(2 * 2 * 4 * 6, &[1, 2, 2, 4, 6], 0.3));
-        let vb = VarBuilder::from_tensors(
-            HashMap::from([("weight".to_string(), w.clone()), ("bias".to_string(), b.clone())]),
-            DType::F32,
-            &Device::Cpu,
-        );
-        let pe = PatchEmbedding::new(&cfg(), vb).unwrap();
-        let got = pe.forward(&x).unwrap().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
-        assert_eq!(got.len(), 2 * 2 * 3);
-        let (w, b, x) = (
-            w.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.to_vec1::<f32>().unwrap(),
-            x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-        );
-        let xi = |c: usize, f: usize, r: usize, col: usize| x[((c * 2 + f) * 4 + r) * 6 + col] as f64;
-        for (f, i, j) in [(0, 0, 0), (1, 1, 2), (0, 1, 1)] {
-            let token = (f * 2 + i) * 3 + j;
-            for o in 0..3 {
-                let mut acc = b[o] as f64;
-                for c in 0..2 {
-                    for (kh, kw) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                        acc += w[o * 8 + c * 4 + kh * 2 + kw] as f64 * xi(c, f, 2 * i + kh, 2 * j + kw);
-                    }
-                }
-                assert!((got[token][o] as f64 - acc).abs() < 1e-6, "token {token} out {o}");
-            }
-        }
-    }
-
-    #[test]
-    fn head_uses_one_time_row_per_frame() {
-        // o = head(LN(h) ⊙ (1 + c) + s), (s, c) = head.modulation + e_frame
-        let (m, hw, hb) = (t(6, &[1, 2, 3], 0.5), t(8 * 3, &[8, 3], 0.6), t(8, &[8], 0.7));
-        let ws = HashMap::from([
-            ("modulation".to_string(), m.clone()),
-            ("head.weight".to_string(), hw.clone()),
-            ("head.bias".to_string(), hb.clone()),
-        ]);
-        let head = Head::new(&cfg(), VarBuilder::from_tensors(ws, DType::F32, &Device::Cpu)).unwrap();
-        let (h, e) = (t(4 * 3, &[1, 4, 3], 0.8), t(2 * 3, &[2, 3], 0.9));
-        let got = head.forward(&h, &e).unwrap().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
-        let v = |x: &Tensor| x.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
-        let (m, hw, hb, h, e) = (v(&m), v(&hw), v(&hb), v(&h), v(&e));
-        for tok in 0..4 {
-            let f = tok / 2; // 2 tokens per frame
-            let row = &h[tok * 3..tok * 3 + 3];
-            let mean = row.iter().sum::<f64>() / 3.0;
-            let var = row.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 3.0;
-            let y: Vec<f64> = (0..3)
-                .map(|j| (row[j] - mean) / (var + 1e-6).sqrt() * (1.0 + m[3 + j] + e[f * 3 + j]) + m[j] + e[f * 3 + j])
-                .collect();
-            for o in 0..8 {
-                let want = hb[o] + (0..3).map(|j| hw[o * 3 + j] * y[j]).sum::<f64>();
-                assert!((got[tok][o] as f64 - want).abs() < 1e-5, "token {tok} out {o}");
-            }
-        }
+        unpatchify(&o.reshape((b, f, gh, gw, n))?, self.patch_embedding.patch(), self.cfg.out_dim)
     }
 }

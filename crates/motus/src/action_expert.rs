@@ -3,10 +3,10 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{layer_norm_modulate, Linear};
+use wamachine_core::nn::wan::{Ffn, Head, TimeCond, TimeEmbedding};
 
 use crate::config::Config;
-use crate::nn::{Ffn, HeadSpace, Mlp3, TimeCond, TimeEmbedding};
+use crate::nn::{HeadSpace, Mlp3};
 
 /// `action_expert`.
 #[derive(Clone, Debug)]
@@ -14,9 +14,11 @@ pub struct ActionExpert {
     input_encoder: InputEncoder,
     /// `registers` `[1, R, D_a]`.
     registers: Tensor,
+    /// `time_embedding.{0,2}`, `time_projection.1`, in f32 (spec §7.1).
     time: TimeEmbedding,
     pub(crate) blocks: Vec<ActionBlock>,
-    decoder: Decoder,
+    /// `decoder`: `(s, c) = modulation + e_a`, `y = action_head.0(LN(h)·(1 + c) + s)`.
+    decoder: Head,
     num_actions: usize,
     action_dim: usize,
 }
@@ -29,9 +31,9 @@ impl ActionExpert {
         Ok(Self {
             input_encoder: InputEncoder::new(cfg, vb.pp("input_encoder"))?,
             registers: vb.get((1, a.num_registers, a.dim), "registers")?,
-            time: TimeEmbedding::new(a.freq_dim, a.dim, vb.clone())?,
+            time: TimeEmbedding::new(a.freq_dim, a.dim, vb.to_dtype(DType::F32))?,
             blocks,
-            decoder: Decoder::new(a.dim, a.action_dim, a.eps, vb.pp("decoder"))?,
+            decoder: Head::new(a.dim, a.action_dim, a.eps, "action_head.0", vb.pp("decoder"))?,
             num_actions: a.num_actions,
             action_dim: a.action_dim,
         })
@@ -65,12 +67,12 @@ impl ActionExpert {
 
     /// Action time conditioning `e_a`, `E_a` (spec §4.3).
     pub(crate) fn time(&self, t: f64) -> Result<TimeCond> {
-        self.time.forward(t)
+        self.time.forward(&[t])
     }
 
     /// Decoder output for every action-expert token `[B, 1+N+R, action_dim]` (spec §6).
     pub(crate) fn decode(&self, h: &Tensor, time: &TimeCond) -> Result<Tensor> {
-        self.decoder.forward(h, time)
+        self.decoder.forward(h, time.embedding())
     }
 }
 
@@ -98,7 +100,7 @@ impl InputEncoder {
 /// `blocks.{l}`: the action block of coupled group l.
 #[derive(Clone, Debug)]
 pub(crate) struct ActionBlock {
-    /// `modulation` `[1, 6, D_a]`, f32.
+    /// `modulation` as `[6, D_a]`, f32.
     pub(crate) modulation: Tensor,
     pub(crate) attn: HeadSpace,
     pub(crate) ffn: Ffn,
@@ -108,33 +110,9 @@ impl ActionBlock {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let a = &cfg.action;
         Ok(Self {
-            modulation: vb.to_dtype(DType::F32).get((1, 6, a.dim), "modulation")?,
+            modulation: vb.to_dtype(DType::F32).get((1, 6, a.dim), "modulation")?.reshape((6, a.dim))?,
             attn: HeadSpace::new("action", a.dim, cfg.num_heads(), cfg.head_dim(), a.eps, vb.clone())?,
             ffn: Ffn::new(a.dim, a.ffn_dim, vb.pp("ffn"))?,
         })
-    }
-}
-
-/// `decoder`: `(s, c) = modulation + e_a`, `y = action_head.0(LN(h)·(1 + c) + s)`.
-#[derive(Clone, Debug)]
-struct Decoder {
-    modulation: Tensor,
-    action_head: Linear,
-    eps: f64,
-}
-
-impl Decoder {
-    fn new(dim: usize, action_dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            modulation: vb.to_dtype(DType::F32).get((1, 2, dim), "modulation")?,
-            action_head: Linear::new(dim, action_dim, vb.pp("action_head.0"))?,
-            eps,
-        })
-    }
-
-    fn forward(&self, h: &Tensor, time: &TimeCond) -> Result<Tensor> {
-        let m = self.modulation.broadcast_add(&time.embedding().unsqueeze(1)?)?.chunk(2, 1)?;
-        let x = layer_norm_modulate(&h.to_dtype(DType::F32)?, &m[0], &m[1], self.eps)?;
-        self.action_head.forward(&x)
     }
 }

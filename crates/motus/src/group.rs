@@ -6,14 +6,13 @@
 //! to the weight dtype by the linear layers.
 
 use candle_core::{Module, Result, Tensor};
-use wamachine_core::nn::{gated_add, joint_attention, layer_norm, layer_norm_modulate_to, merge_heads, residual_add};
+use wamachine_core::nn::wan::{Block, Modulation};
+use wamachine_core::nn::{attention, joint_attention, layer_norm, merge_heads, residual_add, KvCache};
 
 use crate::action_expert::ActionBlock;
 use crate::condition::Condition;
 use crate::model::StepContext;
-use crate::nn::modulation6;
 use crate::und_expert::UndBlock;
-use crate::wan_model::WanBlock;
 
 /// A point inside a coupled group whose tensor a [`Tap`] may observe.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -66,7 +65,7 @@ pub(crate) struct Streams {
 /// One coupled layer group: views of the three experts' blocks of one index.
 pub(crate) struct CoupledGroup<'a> {
     pub(crate) index: usize,
-    pub(crate) video: &'a WanBlock,
+    pub(crate) video: &'a Block,
     pub(crate) action: &'a ActionBlock,
     pub(crate) und: &'a UndBlock,
     /// LayerNorm eps of the video, action and und experts.
@@ -84,16 +83,17 @@ impl CoupledGroup<'_> {
     ) -> Result<Streams> {
         let l = self.index;
         let [eps_v, eps_a, eps_u] = self.eps;
-        let mv = modulation6(&self.video.modulation, ctx.video())?;
-        let ma = modulation6(&self.action.modulation, ctx.action())?;
+        let (video_attn, cross_attn) = (self.video.self_attn(), self.video.cross_attn());
+        let mv = self.video.modulation(ctx.video().projection())?;
+        let ma = Modulation::new(&self.action.modulation, ctx.action().projection())?;
         // spec §5 step 1 (pre-norms)
         // sub-layer inputs straight in the GEMM dtype (the linears would cast them)
-        let wdt = self.video.self_attn.o.dtype();
-        let xv = layer_norm_modulate_to(&h.video, &mv[0], &mv[1], eps_v, wdt)?;
-        let xa = layer_norm_modulate_to(&h.action, &ma[0], &ma[1], eps_a, wdt)?;
+        let wdt = video_attn.dtype();
+        let xv = mv.attn_input(&h.video, eps_v, wdt)?;
+        let xa = ma.attn_input(&h.action, eps_a, wdt)?;
         let xu = layer_norm(&h.und, eps_u)?;
         // spec §5 step 2 (per-stream q/k/v in the shared head space)
-        let (qv, kv, vv) = self.video.self_attn.qkv(&xv, cond.rope())?;
+        let (qv, KvCache { k: kv, v: vv }) = video_attn.qkv(&xv, cond.rope())?;
         let (qa, ka, va) = self.action.attn.qkv(&xa)?;
         let (qu, ku, vu) = self.und.attn.qkv(&xu)?;
         let dtype = qv.dtype();
@@ -106,30 +106,30 @@ impl CoupledGroup<'_> {
             tap.record(l, Probe::JointV, &Tensor::cat(&v, 2)?)?;
         }
         // spec §5 step 3 (joint attention over [video ; action ; und], no mask)
-        let o = joint_attention(&q, &k, &v, None, 1.0 / (qv.dim(3)? as f64).sqrt())?;
+        let o = joint_attention(&q, &k, &v, None, video_attn.scale())?;
         tap.record(l, Probe::JointOut, &o)?;
         let (lv, la, lu) = (qv.dim(2)?, qa.dim(2)?, qu.dim(2)?);
-        let ov = merge_heads(&o.narrow(2, 0, lv)?)?;
         let oa = merge_heads(&o.narrow(2, lv, la)?)?;
         let ou = merge_heads(&o.narrow(2, lv + la, lu)?)?;
         // spec §5 step 4 (attention residuals; und has no gate)
-        // (gated_add casts the sub-layer output to the stream dtype)
-        let video = gated_add(&h.video, &mv[2], &self.video.self_attn.o.forward(&ov)?)?;
-        let action = gated_add(&h.action, &ma[2], &self.action.attn.o.forward(&oa)?)?;
+        // (the gated residual casts the sub-layer output to the stream dtype)
+        let video = mv.attn_residual(&h.video, &video_attn.output(&o.narrow(2, 0, lv)?)?)?;
+        let action = ma.attn_residual(&h.action, &self.action.attn.o.forward(&oa)?)?;
         let und = (&h.und + self.und.attn.o.forward(&ou)?.to_dtype(h.und.dtype())?)?;
         tap.record(l, Probe::VideoPostAttn, &video)?;
         tap.record(l, Probe::ActionPostAttn, &action)?;
         tap.record(l, Probe::UndPostAttn, &und)?;
-        // spec §5 step 5 (video cross-attention to the cached text K/V)
-        let y = self.video.norm3.forward_to(&video, self.video.cross_attn.dtype())?;
-        let cross = self.video.cross_attn.forward(&y, cond.text().cross_kv(l)?, l, tap)?;
-        let video = residual_add(&video, &cross)?;
+        // spec §5 step 5 (video cross-attention to the cached text K/V; no mask, no RoPE)
+        let text = cond.text().cross_kv(l)?;
+        let q = cross_attn.query(&self.video.cross_input(&video)?)?;
+        tap.record(l, Probe::CrossQ, &q)?;
+        let out = attention(&q, &text.k, &text.v, None, cross_attn.scale())?;
+        tap.record(l, Probe::CrossOut, &out)?;
+        let video = residual_add(&video, &cross_attn.output(&out)?)?;
         tap.record(l, Probe::VideoPostCross, &video)?;
         // spec §5 step 6 (FFNs)
-        let fv = self.video.ffn.forward(&layer_norm_modulate_to(&video, &mv[3], &mv[4], eps_v, wdt)?)?;
-        let video = gated_add(&video, &mv[5], &fv)?;
-        let fa = self.action.ffn.forward(&layer_norm_modulate_to(&action, &ma[3], &ma[4], eps_a, wdt)?)?;
-        let action = gated_add(&action, &ma[5], &fa)?;
+        let video = mv.ffn_residual(&video, self.video.ffn(), eps_v)?;
+        let action = ma.ffn_residual(&action, &self.action.ffn, eps_a)?;
         let fu = self.und.ffn.forward(&layer_norm(&und, eps_u)?)?;
         let und = (&und + fu.to_dtype(und.dtype())?)?;
         Ok(Streams { video, action, und })

@@ -51,7 +51,7 @@ pub use config::{ActionConfig, Config, ConfigError, UndConfig, VideoConfig};
 pub use group::{Probe, Tap};
 pub use load::{key_map, load, VLM_SKIP};
 pub use model::{video_rope_axes, Motus, MotusInput, MotusOutput, StepContext};
-pub use nn::TimeCond;
 pub use sampler::{Frame0Reset, JointState, MotusSolver};
 pub use verify::verify;
 pub use vlm::{VisionLanguageEncoder, VlmConfig, VlmFeatures, VlmKeys, VlmPrompt};
+pub use wamachine_core::nn::wan::TimeCond;

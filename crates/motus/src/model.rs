@@ -8,6 +8,7 @@ use candle_nn::VarBuilder;
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
+use wamachine_core::nn::wan::TimeCond;
 use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
@@ -15,7 +16,6 @@ use crate::action_expert::ActionExpert;
 use crate::condition::{Condition, TextContext};
 use crate::config::Config;
 use crate::group::{CoupledGroup, Streams, Tap};
-use crate::nn::TimeCond;
 use crate::und_expert::UndExpert;
 use crate::vlm::VlmFeatures;
 use crate::wan_model::WanModel;
@@ -128,7 +128,7 @@ impl Motus {
     /// only): `C` and every group's cross-attention K/V, once per instruction.
     pub fn text_context(&self, t5: &Tensor) -> Result<TextContext> {
         let context = self.video.context(t5)?;
-        let cross_kv = self.video.blocks.iter().map(|b| b.cross_attn.kv(&context)).collect::<Result<_>>()?;
+        let cross_kv = self.video.blocks.iter().map(|b| b.cross_attn().context_kv(&context)).collect::<Result<_>>()?;
         Ok(TextContext { context, cross_kv })
     }
 
@@ -242,7 +242,7 @@ impl SplitDit for Motus {
 
     /// Video head + unpatchify and the action decoder (spec §6); h_u^L is discarded.
     fn output(&self, h: Hidden, ctx: &StepContext, cond: &Condition) -> Result<MotusOutput> {
-        let video = self.video.head(h.get(Stream::Video)?, ctx.video(), cond.grid())?;
+        let video = self.video.head(h.get(Stream::Video)?, ctx.video().embedding(), cond.grid())?;
         let action_tokens = self.action.decode(h.get(Stream::Action)?, ctx.action())?;
         let action = action_tokens.narrow(1, 1, self.cfg.action.num_actions)?;
         Ok(MotusOutput { video, action, action_tokens })

@@ -3,9 +3,10 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use wamachine_core::nn::wan::Ffn;
 
 use crate::config::Config;
-use crate::nn::{Ffn, HeadSpace, Mlp3};
+use crate::nn::{HeadSpace, Mlp3};
 use crate::vlm::VlmFeatures;
 
 /// `und_expert`.

@@ -1,4 +1,6 @@
-//! DiT building blocks shared by more than one model.
+//! DiT building blocks shared by more than one model: the layers ([`Linear`], norms,
+//! activations, AdaLN modulation, RoPE, attention, patchify, the timestep sinusoid) and the
+//! Wan2.x DiT modules built from them ([`wan`]).
 //!
 //! Reference checks run in f32; for bf16 speed paths the blocks keep the statistics and the
 //! position/time tables in f32 (as the official code does) and say so where they do.
@@ -19,6 +21,7 @@ pub mod norm;
 pub mod patch;
 pub mod rope;
 pub mod timestep;
+pub mod wan;
 
 pub use activation::Activation;
 pub use adaln::{gated_add, layer_norm_modulate, layer_norm_modulate_to, modulate, residual_add};

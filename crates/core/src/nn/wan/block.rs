@@ -1,22 +1,16 @@
-//! One transformer block (`blocks.{i}`), identical in structure for both experts (spec §3):
-//! modulated self/joint attention with RMS-normed, RoPE'd q/k, affine-norm cross-attention to
-//! the context (no gate, no RoPE), modulated GELU-tanh FFN.
+//! `blocks.{l}` (Fast-WAM spec §3, Motus spec §5): modulated self-attention with RMS-normed,
+//! RoPE'd q/k, affine-norm cross-attention to the context (no gate, no RoPE), modulated
+//! GELU-tanh FFN.
 //!
 //! Precision: LayerNorm statistics, modulation, gates and the residual stream in f32; RMSNorm
-//! accumulates in f32 (candle's fused kernel); RoPE rotates in f32 with f64-derived tables;
-//! the matmuls and attention run in the compute dtype (logits and softmax in f32).
+//! accumulates in f32; RoPE rotates in f32 with f64-derived tables; the matmuls and attention
+//! run in the compute dtype (logits and softmax in f32).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use wamachine_core::nn::{
-    attention, column_heads, gated_add, joint_attention, layer_norm_modulate_to, merge_heads, norm_rope_heads,
-    residual_add, split_qkv, Activation, KvCache, LayerNorm, Linear, RmsNorm, RopeTable,
-};
 
-#[cfg(test)]
-use {candle_core::DType, wamachine_core::nn::split_heads};
-
-use crate::STREAM_DTYPE;
+use super::{grouped, modulation_rows, ungrouped, Attention};
+use crate::nn::{gated_add, layer_norm_modulate_to, residual_add, Activation, KvCache, LayerNorm, Linear, RopeTable};
 
 /// Widths of one expert's blocks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -29,91 +23,14 @@ pub struct BlockDims {
 }
 
 impl BlockDims {
-    /// Attention width A = heads × head_dim (may differ from D: the action expert).
+    /// Attention width A = heads × head_dim.
     pub fn attn_dim(&self) -> usize {
         self.heads * self.head_dim
     }
 }
 
-/// `self_attn` (spec §3 steps 3–5) and `cross_attn` (step 6) — the same modules: q/k/v
-/// projections D → A, full-width q/k RMSNorm, output A → D. Self-attention uses [`Self::qkv`] +
-/// [`Self::attend`]; cross-attention [`Self::context_kv`] once per replan + [`Self::forward`].
-///
-/// The three projections are held stacked, `[W_q; W_k; W_v]` `[3A, D]`: self-attention runs
-/// them as one GEMM, cross-attention its q rows on the tokens and its k/v rows on the context.
-#[derive(Clone, Debug)]
-pub struct Attention {
-    qkv: Linear,
-    o: Linear,
-    norm_q: RmsNorm,
-    norm_k: RmsNorm,
-    heads: usize,
-    head_dim: usize,
-}
-
-impl Attention {
-    pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
-        let (d, a) = (dims.dim, dims.attn_dim());
-        Ok(Self {
-            qkv: Linear::stacked(d, a, true, &[vb.pp("q"), vb.pp("k"), vb.pp("v")])?,
-            o: Linear::new(a, d, vb.pp("o"))?,
-            norm_q: RmsNorm::new(a, eps, vb.pp("norm_q"))?,
-            norm_k: RmsNorm::new(a, eps, vb.pp("norm_k"))?,
-            heads: dims.heads,
-            head_dim: dims.head_dim,
-        })
-    }
-
-    /// The compute dtype (of the projections' weights).
-    pub fn dtype(&self) -> candle_core::DType {
-        self.qkv.dtype()
-    }
-
-    fn attn_dim(&self) -> usize {
-        self.heads * self.head_dim
-    }
-
-    /// `q̃ = RoPE(RMS(q(u)))` `[B, H, N, d]` and this expert's keys/values
-    /// `k̃ = RoPE(RMS(k(u)))`, `v = v(u)` (spec §3 step 3), in the compute dtype; the three
-    /// projections in one GEMM. On CUDA `v` is a head view into its output.
-    pub fn qkv(&self, u: &Tensor, rope: &RopeTable) -> Result<(Tensor, KvCache)> {
-        let (q, k, v) = split_qkv(&self.qkv.forward(u)?, self.heads)?;
-        let q = norm_rope_heads(&q, self.heads, &self.norm_q, Some(rope))?;
-        let k = norm_rope_heads(&k, self.heads, &self.norm_k, Some(rope))?;
-        Ok((q, KvCache { k, v }))
-    }
-
-    /// `Linear_o(MHA(q̃, K̃, Ṽ, mask))` (spec §3 steps 4–5 without the gate); `mask` additive.
-    pub fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-        let a = attention(q, k, v, mask, 1.0 / (self.head_dim as f64).sqrt())?;
-        self.o.forward(&merge_heads(&a)?)
-    }
-
-    /// [`Self::attend`] over the keys/values `[prefix ; own]` (on CUDA read where they lie:
-    /// [`joint_attention`], no concatenation of the prefill K/V every step).
-    pub fn attend_after(&self, q: &Tensor, prefix: &KvCache, own: &KvCache, mask: Option<&Tensor>) -> Result<Tensor> {
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let a = joint_attention(&[q], &[&prefix.k, &own.k], &[&prefix.v, &own.v], mask, scale)?;
-        self.o.forward(&merge_heads(&a)?)
-    }
-
-    /// `k' = RMS(k(c))`, `v' = v(c)` `[B, H, L, d]` of the embedded context `c` (one GEMM for
-    /// both) — constant per replan, computed once into the condition.
-    pub fn context_kv(&self, c: &Tensor) -> Result<KvCache> {
-        let a = self.attn_dim();
-        let kv = self.qkv.rows(a, 2 * a)?.forward(c)?;
-        let k = norm_rope_heads(&kv.narrow(2, 0, a)?, self.heads, &self.norm_k, None)?;
-        KvCache { k, v: column_heads(&kv, 2, 1, self.heads)? }.compact()
-    }
-
-    /// `Linear_o'(MHA(RMS(q'(y)), k', v'))`, all-true mask.
-    pub fn forward(&self, y: &Tensor, context: &KvCache) -> Result<Tensor> {
-        let q = norm_rope_heads(&self.qkv.rows(0, self.attn_dim())?.forward(y)?, self.heads, &self.norm_q, None)?;
-        self.attend(&q, &context.k, &context.v, None)
-    }
-}
-
-/// `ffn` (spec §3 step 7): `Linear₂(GELU_tanh(Linear₀(z)))`.
+/// `ffn`: `FFN(z) = Linear₂(GELU_tanh(Linear₀(z)))`, keys `0` and `2` (bias and activation of
+/// `Linear₀` fused on CUDA).
 #[derive(Clone, Debug)]
 pub struct Ffn {
     fc0: Linear,
@@ -121,67 +38,81 @@ pub struct Ffn {
 }
 
 impl Ffn {
-    pub fn new(dims: &BlockDims, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc0: Linear::new(dims.dim, dims.ffn_dim, vb.pp("0"))?,
-            fc2: Linear::new(dims.ffn_dim, dims.dim, vb.pp("2"))?,
-        })
+    pub fn new(dim: usize, ffn_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc0: Linear::new(dim, ffn_dim, vb.pp("0"))?, fc2: Linear::new(ffn_dim, dim, vb.pp("2"))? })
     }
 
-    pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
+    /// The compute dtype (of the weights).
+    pub fn dtype(&self) -> DType {
+        self.fc0.dtype()
+    }
+}
+
+impl Module for Ffn {
+    fn forward(&self, z: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.fc0.forward_act(z, Activation::GeluTanh)?)
     }
 }
 
-/// The six modulation chunks of a block for G token groups, each `[1, G, 1, D]` (f32).
-struct Modulation {
-    chunks: Vec<Tensor>,
+/// The six modulation rows of a block for G token groups, `(s₁, c₁, g₁, s₂, c₂, g₂) = M + m`
+/// (f32): shift, scale and gate of the attention and of the FFN. A stream `h` `[B, S, D]` is
+/// read as G groups of S/G consecutive tokens, group g modulated by row g.
+#[derive(Clone, Debug)]
+pub struct Modulation {
+    /// `[G, 1, D]` each.
+    rows: Vec<Tensor>,
 }
 
 impl Modulation {
-    fn shift_attn(&self) -> &Tensor {
-        &self.chunks[0]
+    /// `M + m` for a table `M` `[6, D]` and time rows `m` `[G, 6, D]`.
+    pub fn new(table: &Tensor, t_mod: &Tensor) -> Result<Self> {
+        if table.dims2()?.0 != 6 {
+            candle_core::bail!("a block modulation table is [6, D], not {:?}", table.dims());
+        }
+        Ok(Self { rows: modulation_rows(table, t_mod)? })
     }
-    fn scale_attn(&self) -> &Tensor {
-        &self.chunks[1]
+
+    fn groups(&self) -> Result<usize> {
+        self.rows[0].dim(0)
     }
-    fn gate_attn(&self) -> &Tensor {
-        &self.chunks[2]
+
+    /// `LN(h)·(1 + c) + s` of `h` `[B, S, D]`, in `dtype` (the GEMM input of the sub-layer).
+    fn modulated(&self, h: &Tensor, shift: usize, eps: f64, dtype: DType) -> Result<Tensor> {
+        let (s, c) = (&self.rows[shift], &self.rows[shift + 1]);
+        ungrouped(&layer_norm_modulate_to(&grouped(h, self.groups()?)?, s, c, eps, dtype)?)
     }
-    fn shift_ffn(&self) -> &Tensor {
-        &self.chunks[3]
+
+    /// `h + g·y`, `y` cast to `h`'s dtype.
+    fn gated(&self, h: &Tensor, gate: usize, y: &Tensor) -> Result<Tensor> {
+        let groups = self.groups()?;
+        ungrouped(&gated_add(&grouped(h, groups)?, &self.rows[gate], &grouped(y, groups)?)?)
     }
-    fn scale_ffn(&self) -> &Tensor {
-        &self.chunks[4]
+
+    /// The attention input `u = LN(h)·(1 + c₁) + s₁` in `dtype`.
+    pub fn attn_input(&self, h: &Tensor, eps: f64, dtype: DType) -> Result<Tensor> {
+        self.modulated(h, 0, eps, dtype)
     }
-    fn gate_ffn(&self) -> &Tensor {
-        &self.chunks[5]
+
+    /// The attention residual `h + g₁·y`.
+    pub fn attn_residual(&self, h: &Tensor, y: &Tensor) -> Result<Tensor> {
+        self.gated(h, 2, y)
+    }
+
+    /// The FFN sub-layer `h + g₂·FFN(LN(h)·(1 + c₂) + s₂)`.
+    pub fn ffn_residual(&self, h: &Tensor, ffn: &Ffn, eps: f64) -> Result<Tensor> {
+        let f = ffn.forward(&self.modulated(h, 3, eps, ffn.dtype())?)?;
+        self.gated(h, 5, &f)
     }
 }
 
-/// `[B, S, D]` → `[B, G, S/G, D]`: consecutive token groups sharing one modulation row (the
-/// latent frames of the video expert, all tokens for the action expert).
-pub(crate) fn grouped(x: &Tensor, groups: usize) -> Result<Tensor> {
-    let (b, s, d) = x.dims3()?;
-    if s % groups != 0 {
-        candle_core::bail!("{s} tokens do not split into {groups} modulation groups");
-    }
-    x.reshape((b, groups, s / groups, d))
-}
-
-/// `[B, G, S/G, D]` → `[B, S, D]`.
-pub(crate) fn ungrouped(x: &Tensor) -> Result<Tensor> {
-    let (b, g, n, d) = x.dims4()?;
-    x.reshape((b, g * n, d))
-}
-
-/// `blocks.{i}`: modulation table `[1, 6, D]` plus the four sub-modules.
+/// `blocks.{l}`: the modulation table `M` plus the four sub-modules.
 #[derive(Clone, Debug)]
 pub struct Block {
-    /// `M_ℓ` as `[6, D]`, f32.
+    /// `M` as `[6, D]`, f32.
     modulation: Tensor,
     self_attn: Attention,
-    pub(crate) cross_attn: Attention,
+    cross_attn: Attention,
+    /// Affine LayerNorm before the cross-attention, f32.
     norm3: LayerNorm,
     ffn: Ffn,
     eps: f64,
@@ -189,43 +120,52 @@ pub struct Block {
 
 impl Block {
     pub fn new(dims: &BlockDims, eps: f64, vb: VarBuilder) -> Result<Self> {
-        let modulation = vb.to_dtype(STREAM_DTYPE).get((1, 6, dims.dim), "modulation")?.reshape((6, dims.dim))?;
+        let modulation = vb.to_dtype(DType::F32).get((1, 6, dims.dim), "modulation")?.reshape((6, dims.dim))?;
         Ok(Self {
             modulation,
             self_attn: Attention::new(dims, eps, vb.pp("self_attn"))?,
             cross_attn: Attention::new(dims, eps, vb.pp("cross_attn"))?,
-            norm3: LayerNorm::new(dims.dim, eps, vb.pp("norm3").to_dtype(STREAM_DTYPE))?,
-            ffn: Ffn::new(dims, vb.pp("ffn"))?,
+            norm3: LayerNorm::new(dims.dim, eps, vb.pp("norm3").to_dtype(DType::F32))?,
+            ffn: Ffn::new(dims.dim, dims.ffn_dim, vb.pp("ffn"))?,
             eps,
         })
     }
 
-    /// `(s₁, c₁, g₁, s₂, c₂, g₂) = M_ℓ + m` (spec §3 step 1) for `t_mod [G, 6, D]`.
-    fn modulation(&self, t_mod: &Tensor) -> Result<Modulation> {
-        let m = t_mod.broadcast_add(&self.modulation)?;
-        let chunks = (0..6).map(|i| m.narrow(1, i, 1)?.unsqueeze(0)).collect::<Result<_>>()?;
-        Ok(Modulation { chunks })
+    pub fn self_attn(&self) -> &Attention {
+        &self.self_attn
     }
 
-    /// `u = LN(h) ⊙ (1 + c₁) + s₁` (spec §3 step 2), grouped `[B, G, S/G, D]`.
-    fn attn_input(&self, h: &Tensor, m: &Modulation) -> Result<Tensor> {
-        layer_norm_modulate_to(h, m.shift_attn(), m.scale_attn(), self.eps, self.self_attn.dtype())
+    pub fn cross_attn(&self) -> &Attention {
+        &self.cross_attn
     }
 
-    /// Keys/values this block contributes to the joint attention (spec §3 step 3), without the
-    /// rest of the block: what the prefill needs from the last layer.
+    pub fn ffn(&self) -> &Ffn {
+        &self.ffn
+    }
+
+    /// `(s₁, c₁, g₁, s₂, c₂, g₂) = M + m` for the time rows `t_mod` `[G, 6, D]`.
+    pub fn modulation(&self, t_mod: &Tensor) -> Result<Modulation> {
+        Modulation::new(&self.modulation, t_mod)
+    }
+
+    /// The cross-attention input `norm3(h)` in the cross-attention's compute dtype.
+    pub fn cross_input(&self, h: &Tensor) -> Result<Tensor> {
+        self.norm3.forward_to(h, self.cross_attn.dtype())
+    }
+
+    /// The keys/values this block's self-attention contributes (`k̃`, `v`), without the rest of
+    /// the block: what a prefill needs from the last layer.
     pub fn self_kv(&self, h: &Tensor, t_mod: &Tensor, rope: &RopeTable) -> Result<KvCache> {
-        let groups = t_mod.dim(0)?;
-        let u = ungrouped(&self.attn_input(&grouped(h, groups)?, &self.modulation(t_mod)?)?)?;
+        let u = self.modulation(t_mod)?.attn_input(h, self.eps, self.self_attn.dtype())?;
         Ok(self.self_attn.qkv(&u, rope)?.1)
     }
 
-    /// `h_{ℓ+1} = Block_ℓ(h_ℓ)` (spec §3) and this block's own `(k̃, v)`.
+    /// `h_{ℓ+1} = Block_ℓ(h_ℓ)` and this block's own `(k̃, v)`.
     ///
     /// `h [B, S, D]` (f32); `t_mod [G, 6, D]` one modulation row per group of S/G consecutive
     /// tokens; `mask` additive over the keys `[prefix ; own]`; `prefix` the keys/values of
-    /// another expert's tokens of the same layer (the action expert reads the video prefill);
-    /// `context` this block's cross-attention keys/values.
+    /// other tokens of the same layer, attended before the block's own (Fast-WAM's action
+    /// expert reads the video prefill); `context` the cross-attention keys/values.
     pub fn forward(
         &self,
         h: &Tensor,
@@ -235,26 +175,19 @@ impl Block {
         prefix: Option<&KvCache>,
         context: &KvCache,
     ) -> Result<(Tensor, KvCache)> {
-        let groups = t_mod.dim(0)?;
         let m = self.modulation(t_mod)?;
-        let h = grouped(h, groups)?;
-        // spec §3 steps 2–5 (self / joint attention)
-        let u = ungrouped(&self.attn_input(&h, &m)?)?;
+        // self / joint attention
+        let u = m.attn_input(h, self.eps, self.self_attn.dtype())?;
         let (q, own) = self.self_attn.qkv(&u, rope)?;
         let y = match prefix {
             Some(cache) => self.self_attn.attend_after(&q, cache, &own, mask)?,
             None => self.self_attn.attend(&q, &own.k, &own.v, mask)?,
         };
-        let h = gated_add(&h, m.gate_attn(), &grouped(&y, groups)?)?; // y cast to the f32 stream inside
-                                                                      // spec §3 step 6 (cross-attention, no gate)
-        let flat = ungrouped(&h)?;
-        let c = self.cross_attn.forward(&self.norm3.forward_to(&flat, self.cross_attn.dtype())?, context)?;
-        let h = grouped(&residual_add(&flat, &c)?, groups)?;
-        // spec §3 step 7 (FFN)
-        let z = ungrouped(&layer_norm_modulate_to(&h, m.shift_ffn(), m.scale_ffn(), self.eps, self.ffn.fc0.dtype())?)?;
-        let f = self.ffn.forward(&z)?;
-        let h = gated_add(&h, m.gate_ffn(), &grouped(&f, groups)?)?;
-        Ok((ungrouped(&h)?, own))
+        let h = m.attn_residual(h, &y)?;
+        // cross-attention, no gate
+        let h = residual_add(&h, &self.cross_attn.forward(&self.cross_input(&h)?, context)?)?;
+        let h = m.ffn_residual(&h, &self.ffn, self.eps)?;
+        Ok((h, own))
     }
 }
 
@@ -262,9 +195,9 @@ impl Block {
 mod tests {
     //! The block against a plain f64 implementation of spec §3, written with loops.
     use super::*;
+    use crate::nn::{merge_heads, split_heads, RopeAxis, RopeFreqs, RopePairing};
     use candle_core::Device;
     use std::collections::HashMap;
-    use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing};
 
     type M = Vec<Vec<f64>>;
 
@@ -405,11 +338,11 @@ mod tests {
         )
         .unwrap();
         let allowed = |i: usize, j: usize| !(i < 2 && j == 1); // group 0 may not see prefix key 1
-        let mask = wamachine_core::nn::attention::additive_mask(s, np + s, dev, allowed).unwrap();
+        let mask = crate::nn::attention::additive_mask(s, np + s, dev, allowed).unwrap();
 
         let tm = Tensor::from_vec(t_mod.concat().iter().map(|&v| v as f32).collect::<Vec<_>>(), (groups, 6, d), dev)
             .unwrap();
-        let cross = block.cross_attn.context_kv(&to_t(&ctx)).unwrap();
+        let cross = block.cross_attn().context_kv(&to_t(&ctx)).unwrap();
         let prefix = KvCache {
             k: split_heads(&to_t(&pk), dims.heads).unwrap(),
             v: split_heads(&to_t(&pv), dims.heads).unwrap(),
@@ -485,6 +418,26 @@ mod tests {
             merge_heads(&own.k).unwrap().squeeze(0).unwrap().to_dtype(DType::F64).unwrap().to_vec2().unwrap();
         for (g, w) in own_k.concat().iter().zip(k.concat()) {
             assert!((g - w).abs() < 1e-5, "k̃ {g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn ffn_is_gelu_tanh_between_two_linears() {
+        let d = &Device::Cpu;
+        let vb = VarBuilder::from_tensors(
+            HashMap::from([
+                ("0.weight".to_string(), Tensor::new(&[[1f32, -1.], [0.5, 2.]], d).unwrap()),
+                ("0.bias".to_string(), Tensor::new(&[0f32, 1.], d).unwrap()),
+                ("2.weight".to_string(), Tensor::new(&[[1f32, 0.], [0., 1.]], d).unwrap()),
+                ("2.bias".to_string(), Tensor::new(&[0f32, 0.], d).unwrap()),
+            ]),
+            DType::F32,
+            d,
+        );
+        // layer 0: [1 − 2, 0.5 + 4 + 1] = [−1, 5.5]; GELU-tanh; identity layer 2
+        let got = Ffn::new(2, 2, vb).unwrap().forward(&Tensor::new(&[[1f32, 2.]], d).unwrap()).unwrap();
+        for (g, w) in got.to_vec2::<f32>().unwrap()[0].iter().zip([gelu_tanh(-1.0), gelu_tanh(5.5)]) {
+            assert!((*g as f64 - w).abs() < 1e-6, "{g} vs {w}");
         }
     }
 }
