@@ -50,7 +50,7 @@ mod gpu {
     use wamachine_core::cuda::{self, EventClock, GraphStep};
     use wamachine_core::graphs::{BlockGraphs, GraphInput};
     use wamachine_core::nn::fused::{self, Kernel};
-    use wamachine_core::profile::{self, OpTimes};
+    use wamachine_core::op_times::{self, OpTimes};
     use wamachine_core::{Hidden, SplitDit};
     use wamachine_solver::SeededNoise;
 
@@ -279,7 +279,7 @@ mod gpu {
     fn device_bound(dev: &Device, spin_ms: f64, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64, OpTimes)> {
         f()?;
         dev.synchronize()?;
-        profile::start(dev)?;
+        op_times::start(dev)?;
         cuda::spin(dev, spin_ms)?;
         let mut clock = EventClock::new(dev)?;
         let t0 = Instant::now();
@@ -288,7 +288,7 @@ mod gpu {
         clock.end();
         let host = t0.elapsed().as_secs_f64() * 1e3;
         let ms = clock.try_take_ms()?;
-        let ops = profile::finish()?;
+        let ops = op_times::finish()?;
         Ok((ms, host, ops))
     }
 

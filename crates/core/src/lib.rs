@@ -8,7 +8,7 @@
 //!   attention, patchify, and the Wan2.x DiT modules built from them ([`nn::wan`]).
 //! - [`golden`]: comparison of computed tensors with the official-code golden vectors;
 //!   [`json`]: typed config reads whose errors name the field.
-//! - [`layout`]: memory order of strided views; [`device`]: `cpu` / `cuda[:N]` device selection; [`profile`]: op-level GPU time breakdown;
+//! - [`layout`]: memory order of strided views; [`device`]: `cpu` / `cuda[:N]` device selection; [`op_times`]: op-level GPU time breakdown;
 //!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture; `graphs`
 //!   (feature `cuda`): a branch's layer segments replayed as CUDA graphs.
 pub mod checkpoint;
@@ -23,7 +23,7 @@ pub mod hidden;
 pub mod json;
 pub mod layout;
 pub mod nn;
-pub mod profile;
+pub mod op_times;
 pub mod split;
 
 pub use dit::SplitDit;

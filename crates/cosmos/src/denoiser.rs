@@ -36,13 +36,13 @@ impl NoisyLatent {
 /// The denoiser's replan condition: the net's [`Condition`] plus the clean conditioning
 /// latents `g` and the condition mask `m` (f32).
 #[derive(Clone, Debug)]
-pub struct PolicyCondition {
+pub struct DenoiserCondition {
     dit: Condition,
     clean_latents: Tensor,
     mask: Tensor,
 }
 
-impl PolicyCondition {
+impl DenoiserCondition {
     pub fn dit(&self) -> &Condition {
         &self.dit
     }
@@ -114,7 +114,7 @@ impl Denoiser {
         text: &Tensor,
         clean_latents: &Tensor,
         padding_mask: Option<&Tensor>,
-    ) -> Result<PolicyCondition> {
+    ) -> Result<DenoiserCondition> {
         let mask = self.layout().condition_mask(clean_latents.dim(0)?, self.dit.device())?;
         self.prepare_with_mask(text, clean_latents, &mask, padding_mask)
     }
@@ -126,7 +126,7 @@ impl Denoiser {
         clean_latents: &Tensor,
         condition_mask: &Tensor,
         padding_mask: Option<&Tensor>,
-    ) -> Result<PolicyCondition> {
+    ) -> Result<DenoiserCondition> {
         let (b, _, t, h, w) = clean_latents.dims5()?;
         if condition_mask.dims() != [b, 1, t, h, w] {
             candle_core::bail!(
@@ -135,7 +135,7 @@ impl Denoiser {
                 clean_latents.dims()
             );
         }
-        Ok(PolicyCondition {
+        Ok(DenoiserCondition {
             dit: self.dit.prepare(text, condition_mask, padding_mask)?,
             clean_latents: clean_latents.to_dtype(DType::F32)?,
             mask: condition_mask.to_dtype(DType::F32)?,
@@ -144,7 +144,7 @@ impl Denoiser {
 
     /// spec §4 steps 1–2: the net input and per-frame timesteps of a call, and its
     /// coefficients.
-    pub fn precondition(&self, noisy: &NoisyLatent, cond: &PolicyCondition) -> Result<(DitInput, Preconditioning)> {
+    pub fn precondition(&self, noisy: &NoisyLatent, cond: &DenoiserCondition) -> Result<(DitInput, Preconditioning)> {
         let x = noisy.x.to_dtype(DType::F32)?;
         let (b, _, t, _, _) = x.dims5()?;
         if x.dims() != cond.clean_latents.dims() {
@@ -167,14 +167,14 @@ impl Denoiser {
     }
 
     /// spec §4 step 4: `x0 = c_skip·x_σ + c_out·F`, conditioning frames replaced by `g`.
-    pub fn finish(&self, f: &Tensor, pre: &Preconditioning, cond: &PolicyCondition) -> Result<Tensor> {
+    pub fn finish(&self, f: &Tensor, pre: &Preconditioning, cond: &DenoiserCondition) -> Result<Tensor> {
         let x0 = (pre.x_sigma.broadcast_mul(&pre.c_skip)? + f.to_dtype(DType::F32)?.broadcast_mul(&pre.c_out)?)?;
         let m = &cond.mask;
         m.broadcast_mul(&cond.clean_latents)? + m.affine(-1.0, 1.0)?.broadcast_mul(&x0)?
     }
 
     /// One denoiser call (the monolithic [`SplitDit::forward`]).
-    pub fn denoise(&self, noisy: &NoisyLatent, cond: &PolicyCondition) -> Result<Tensor> {
+    pub fn denoise(&self, noisy: &NoisyLatent, cond: &DenoiserCondition) -> Result<Tensor> {
         self.forward(noisy, cond)
     }
 }
@@ -188,7 +188,7 @@ pub fn eps_from_x0(noisy: &NoisyLatent, x0: &Tensor) -> Result<Tensor> {
 
 impl SplitDit for Denoiser {
     type Input = NoisyLatent;
-    type Condition = PolicyCondition;
+    type Condition = DenoiserCondition;
     type Context = DenoiserContext;
     type Output = Tensor;
 
@@ -196,17 +196,23 @@ impl SplitDit for Denoiser {
         self.dit.num_layers()
     }
 
-    fn embed(&self, noisy: &NoisyLatent, cond: &PolicyCondition) -> Result<(Hidden, DenoiserContext)> {
+    fn embed(&self, noisy: &NoisyLatent, cond: &DenoiserCondition) -> Result<(Hidden, DenoiserContext)> {
         let (input, pre) = self.precondition(noisy, cond)?;
         let (h, dit) = self.dit.embed(&input, &cond.dit)?;
         Ok((h, DenoiserContext { dit, pre }))
     }
 
-    fn blocks(&self, h: Hidden, layers: Range<usize>, ctx: &DenoiserContext, cond: &PolicyCondition) -> Result<Hidden> {
+    fn blocks(
+        &self,
+        h: Hidden,
+        layers: Range<usize>,
+        ctx: &DenoiserContext,
+        cond: &DenoiserCondition,
+    ) -> Result<Hidden> {
         self.dit.blocks(h, layers, &ctx.dit, &cond.dit)
     }
 
-    fn output(&self, h: Hidden, ctx: &DenoiserContext, cond: &PolicyCondition) -> Result<Tensor> {
+    fn output(&self, h: Hidden, ctx: &DenoiserContext, cond: &DenoiserCondition) -> Result<Tensor> {
         let f = self.dit.output(h, &ctx.dit, &cond.dit)?;
         self.finish(&f, &ctx.pre, cond)
     }

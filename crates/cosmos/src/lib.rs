@@ -8,7 +8,7 @@
 //!   [`DitInput`] with the per-replan [`Condition`] from [`CosmosDit::prepare`] (text K/V of
 //!   every block, mask channels, RoPE table) and the per-forward [`StepContext`] (time
 //!   embedding). Loaded strictly from the official checkpoint by [`CosmosDit::load`].
-//! - [`Denoiser`]: `(x_σ, σ) → x0`, also a `SplitDit`, with [`PolicyCondition`] (adds the clean
+//! - [`Denoiser`]: `(x_σ, σ) → x0`, also a `SplitDit`, with [`DenoiserCondition`] (adds the clean
 //!   conditioning latents); [`Denoiser::precondition`] / [`Denoiser::finish`] are its halves.
 //! - [`sampler`]: the native 5-call replan on `wamachine-solver`'s RES multistep, and the
 //!   official initial noise.
@@ -24,7 +24,7 @@ pub mod sampler;
 pub mod verify;
 
 pub use config::{Config, ConfigError, RopeBuffers, RopeSplit, SamplerConfig};
-pub use denoiser::{Denoiser, DenoiserContext, NoisyLatent, PolicyCondition, Preconditioning};
+pub use denoiser::{Denoiser, DenoiserCondition, DenoiserContext, NoisyLatent, Preconditioning};
 pub use libero::{Layout, MinMax};
 pub use net::{Condition, CosmosDit, DitInput, LoadError, StepContext, TimeEmbedding};
 pub use verify::verify;

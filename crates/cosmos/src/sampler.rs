@@ -9,7 +9,7 @@ use wamachine_core::SplitDit;
 use wamachine_solver::{ResMultistep, Result, Solver, SolverState};
 
 use crate::config::SamplerConfig;
-use crate::denoiser::{Denoiser, NoisyLatent, PolicyCondition};
+use crate::denoiser::{Denoiser, DenoiserCondition, NoisyLatent};
 
 /// The solver of a sampler config.
 pub fn solver(cfg: &SamplerConfig) -> Result<ResMultistep> {
@@ -34,7 +34,7 @@ pub struct Call {
 /// `observe` sees every call before its update.
 pub fn run(
     denoiser: &Denoiser,
-    cond: &PolicyCondition,
+    cond: &DenoiserCondition,
     solver: &impl Solver,
     mut state: SolverState,
     mut observe: impl FnMut(&Call),
@@ -51,7 +51,7 @@ pub fn run(
 
 /// A native replan from the initial noise `ε` (`x_0 = σ_0·ε`, σ_0 = σ_max): the f32 sample
 /// `[B, C, T, H, W]`.
-pub fn sample(denoiser: &Denoiser, cond: &PolicyCondition, solver: &impl Solver, eps: &Tensor) -> Result<Tensor> {
+pub fn sample(denoiser: &Denoiser, cond: &DenoiserCondition, solver: &impl Solver, eps: &Tensor) -> Result<Tensor> {
     let start = solver.start(&eps.affine(solver.schedule().sigma(0)?, 0.0)?, 0)?;
     let done = run(denoiser, cond, solver, start, |_| ())?;
     Ok(solver.sample(&done)?.to_dtype(DType::F32)?)

@@ -13,7 +13,7 @@ use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_solver::{Solver, SolverError};
 
 use crate::config::Config;
-use crate::denoiser::{eps_from_x0, Denoiser, NoisyLatent, PolicyCondition};
+use crate::denoiser::{eps_from_x0, Denoiser, DenoiserCondition, NoisyLatent};
 use crate::net::{CosmosDit, DitInput, LoadError};
 use crate::sampler;
 
@@ -95,7 +95,7 @@ fn mark_inputs(golden: &Golden, report: &mut Report, names: &[String]) -> Result
 
 /// The denoiser condition of the `den.*` and `smp.*` rows: the recorded latents with the
 /// recorded proprio injected into the proprio frame (where the official helper wrote it).
-fn policy_condition(golden: &Golden, denoiser: &Denoiser) -> Result<PolicyCondition, VerifyError> {
+fn policy_condition(golden: &Golden, denoiser: &Denoiser) -> Result<DenoiserCondition, VerifyError> {
     let layout = denoiser.layout();
     let mut clean = golden.tensor("den.in.gt_frames")?.clone();
     if let Some(frame) = layout.proprio_frame {

@@ -44,7 +44,7 @@ use std::sync::Arc;
 
 use candle_core::{DType, Tensor};
 use wamachine_core::{Hidden, SplitDit, Stream};
-use wamachine_cosmos::{Denoiser, DenoiserContext, Layout, MinMax, NoisyLatent, PolicyCondition};
+use wamachine_cosmos::{Denoiser, DenoiserCondition, DenoiserContext, Layout, MinMax, NoisyLatent};
 use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
 use wamachine_stateful::{
     BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
@@ -492,21 +492,21 @@ impl CosmosAdapter {
 }
 
 impl WamModel for CosmosAdapter {
-    type Condition = PolicyCondition;
+    type Condition = DenoiserCondition;
     type StepCtx = DenoiserContext;
 
     fn spec(&self) -> &ModelSpec {
         &self.spec
     }
 
-    fn condition(&self, observation: &Observation) -> ModelResult<PolicyCondition> {
+    fn condition(&self, observation: &Observation) -> ModelResult<DenoiserCondition> {
         let text = self.text.as_ref().ok_or("cosmos: no instruction embedding bound")?;
         let latents = self.conditioning(observation)?;
         let clean = self.clean_latents(&latents, observation.get("state")?)?;
         Ok(self.denoiser.prepare(text, &clean, None)?)
     }
 
-    fn solver(&self, _branch: usize, _track: usize, _cond: &PolicyCondition) -> ModelResult<Box<dyn Solver>> {
+    fn solver(&self, _branch: usize, _track: usize, _cond: &DenoiserCondition) -> ModelResult<Box<dyn Solver>> {
         Ok(Box::new(self.replan_solver()?))
     }
 
@@ -514,7 +514,7 @@ impl WamModel for CosmosAdapter {
         &self,
         _branch: usize,
         input: &StepInput,
-        cond: &PolicyCondition,
+        cond: &DenoiserCondition,
     ) -> ModelResult<(Hidden, DenoiserContext)> {
         let track = &input.tracks[0];
         let noisy = NoisyLatent::new(track.latent.clone(), track.sigma)?;
@@ -527,7 +527,7 @@ impl WamModel for CosmosAdapter {
         h: Hidden,
         layers: Range<usize>,
         ctx: &DenoiserContext,
-        cond: &PolicyCondition,
+        cond: &DenoiserCondition,
     ) -> ModelResult<Hidden> {
         #[cfg(feature = "cuda")]
         if let Some(g) = &self.graphs {
@@ -543,14 +543,14 @@ impl WamModel for CosmosAdapter {
         h: Hidden,
         ctx: &DenoiserContext,
         _input: &StepInput,
-        cond: &PolicyCondition,
+        cond: &DenoiserCondition,
     ) -> ModelResult<Vec<Tensor>> {
         Ok(vec![self.denoiser.output(h, ctx, cond)?])
     }
 
     /// The action frame averaged over its repeats (spec §6), `[chunk, dim]`, un-normalized
     /// with the statistics.
-    fn readout(&self, samples: &[BranchSample], _cond: &PolicyCondition) -> ModelResult<Tensor> {
+    fn readout(&self, samples: &[BranchSample], _cond: &DenoiserCondition) -> ModelResult<Tensor> {
         let actions = self.layout().read_actions(&samples[0].tracks[0])?.squeeze(0)?;
         Ok(match &self.stats {
             Some(stats) => stats.actions().unnormalize(&actions)?,
@@ -561,7 +561,7 @@ impl WamModel for CosmosAdapter {
     fn forecast(
         &self,
         samples: &[BranchSample],
-        _cond: &PolicyCondition,
+        _cond: &DenoiserCondition,
         current: &Observation,
     ) -> ModelResult<Option<Observation>> {
         let Some(encoder) = &self.encoder else { return Ok(None) };

@@ -7,11 +7,11 @@ use candle_core::{DType, Result, Tensor};
 
 #[cfg(feature = "cuda")]
 use super::fused::{self, Kernel};
-use crate::profile::{self, Op};
+use crate::op_times::{self, Op};
 
 /// `x·(1 + scale) + shift`, broadcasting `shift`/`scale` over the token axes.
 pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    let _p = profile::scope(Op::Modulate, x);
+    let _p = op_times::scope(Op::Modulate, x);
     #[cfg(feature = "cuda")]
     if fused::applies(Kernel::Modulate, x)
         && fused::kernel_dtype(x.dtype())
@@ -47,7 +47,7 @@ pub fn layer_norm_modulate_to(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f
 /// `h + gate·y`, broadcasting `gate` over the token axes; `y` is cast to `h`'s dtype first (an
 /// f32 residual stream takes a bf16 sub-layer output as is; on CUDA without a cast kernel).
 pub fn gated_add(h: &Tensor, gate: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let _p = profile::scope(Op::Residual, h);
+    let _p = op_times::scope(Op::Residual, h);
     #[cfg(feature = "cuda")]
     if fused::applies(Kernel::GatedAdd, h)
         && fused::kernel_dtype(h.dtype())
@@ -65,7 +65,7 @@ pub fn gated_add(h: &Tensor, gate: &Tensor, y: &Tensor) -> Result<Tensor> {
 /// `h + y`, `y` cast to `h`'s dtype first (an ungated residual; on CUDA an f32 stream takes a
 /// bf16 `y` in one pass, without a cast kernel).
 pub fn residual_add(h: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let _p = profile::scope(Op::Residual, h);
+    let _p = op_times::scope(Op::Residual, h);
     #[cfg(feature = "cuda")]
     if fused::applies(Kernel::GatedAdd, h) {
         if let Some(out) = super::cuda_kernels::add_f32_bf16(h, y)? {

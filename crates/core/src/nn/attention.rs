@@ -4,7 +4,7 @@ use candle_core::{DType, Device, Result, Tensor, D};
 
 #[cfg(feature = "cuda")]
 use super::fused::{self, Kernel};
-use crate::profile::{self, Op};
+use crate::op_times::{self, Op};
 
 /// Keys and values of earlier tokens, `[B, heads, tokens, d]` each (e.g. Fast-WAM's video
 /// prefill K/V, read by every action step of a replan).
@@ -39,7 +39,7 @@ impl KvCache {
 /// [`merge_heads`] is a free reshape); otherwise the logits come from cuBLAS in the input dtype
 /// and the fused softmax kernel applies scale and mask in f32.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
-    let _p = profile::scope(Op::Attention, q);
+    let _p = op_times::scope(Op::Attention, q);
     #[cfg(feature = "cuda")]
     if let Some(o) = fused_attention(q, k, v, mask, scale)? {
         return Ok(o);
@@ -162,7 +162,7 @@ pub fn joint_attention(
 ) -> Result<Tensor> {
     #[cfg(feature = "cuda")]
     if q.len() > 1 || k.len() > 1 {
-        let _p = q.first().map(|q| profile::scope(Op::Attention, q));
+        let _p = q.first().map(|q| op_times::scope(Op::Attention, q));
         if let Some(o) = fused_joint_attention(q, k, v, mask, scale)? {
             return Ok(o);
         }
@@ -180,7 +180,7 @@ pub fn additive_mask(nq: usize, nk: usize, device: &Device, allowed: impl Fn(usi
 
 /// `[B, N, H·d]` → `[B, H, N, d]` (contiguous); head h = channels `[h·d, (h+1)·d)`.
 pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
-    let _p = profile::scope(Op::Layout, x);
+    let _p = op_times::scope(Op::Layout, x);
     let (b, n, c) = x.dims3()?;
     if !c.is_multiple_of(heads) {
         candle_core::bail!("split_heads: {c} channels do not split into {heads} heads");
@@ -262,7 +262,7 @@ pub fn norm_rope_heads(
             && matches!(d, 32 | 64 | 128 | 256)
             && heads <= 32
         {
-            let _p = profile::scope(Op::Norm, x);
+            let _p = op_times::scope(Op::Norm, x);
             let tables = match rope {
                 Some(r) => {
                     Some((r.cos().contiguous()?, r.sin().contiguous()?, r.pairing() == super::RopePairing::Interleaved))
@@ -295,7 +295,7 @@ pub fn norm_rope_heads(
 
 /// `[B, H, N, d]` → `[B, N, H·d]`.
 pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
-    let _p = profile::scope(Op::Layout, x);
+    let _p = op_times::scope(Op::Layout, x);
     let (b, h, n, d) = x.dims4()?;
     x.transpose(1, 2)?.reshape((b, n, h * d))
 }

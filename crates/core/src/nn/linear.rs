@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::Activation;
-use crate::profile::{self, Op};
+use crate::op_times::{self, Op};
 
 /// Tensors combined into one for a fused op (stacked projection weights, a batched GEMM's
 /// operand).
@@ -158,7 +158,7 @@ pub fn linear_act(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, act: Optio
         dims.push(y.dim(1)?);
         return y.reshape(dims);
     }
-    let _p = profile::scope(Op::Linear, x);
+    let _p = op_times::scope(Op::Linear, x);
     #[cfg(feature = "cuda")]
     if let Some(b) = bias {
         use super::fused::{self, Kernel};

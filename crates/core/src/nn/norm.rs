@@ -8,7 +8,7 @@ use candle_nn::VarBuilder;
 
 #[cfg(feature = "cuda")]
 use super::fused::{self, Kernel};
-use crate::profile::{self, Op};
+use crate::op_times::{self, Op};
 
 /// The fused LayerNorm kernel, when it applies: `LN(x) [·w + b] [·(1 + scale) + shift]`, all
 /// tensors in `x`'s dtype, `w`/`b` of shape `[D]`, `shift`/`scale` per-group rows of `x`.
@@ -49,7 +49,7 @@ pub(crate) fn fused_layer_norm(
             }
         }
     };
-    let _p = profile::scope(Op::Norm, x);
+    let _p = op_times::scope(Op::Norm, x);
     let x = x.contiguous()?;
     let affine = match affine {
         Some((w, b)) => Some((w.contiguous()?, b.contiguous()?)),
@@ -75,7 +75,7 @@ pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
     if let Some(y) = fused_layer_norm(x, eps, None, None, x.dtype())? {
         return Ok(y);
     }
-    let _p = profile::scope(Op::Norm, x);
+    let _p = op_times::scope(Op::Norm, x);
     let dtype = x.dtype();
     let x = x.to_dtype(DType::F32)?;
     let centered = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
@@ -163,7 +163,7 @@ impl Module for RmsNorm {
             // (a weight of another dtype, e.g. an f32 norm on bf16 activations, is cast to x's)
             return candle_nn::ops::rms_norm_slow(x, &self.weight.to_dtype(x.dtype())?, self.eps);
         }
-        let _p = profile::scope(Op::Norm, x);
+        let _p = op_times::scope(Op::Norm, x);
         #[cfg(feature = "cuda")]
         {
             let d = x.dim(D::Minus1)?;

@@ -9,7 +9,7 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 
-use crate::profile::{self, Op};
+use crate::op_times::{self, Op};
 
 /// How the channels of a head form rotation pairs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -139,7 +139,7 @@ impl RopeTable {
     /// TransformerEngine / complex128 rotations): exactly `apply(x as f32)` cast back on the CPU,
     /// one fused kernel (no casts) on CUDA.
     pub fn apply_f32(&self, x: &Tensor) -> Result<Tensor> {
-        let _p = profile::scope(Op::Rope, x);
+        let _p = op_times::scope(Op::Rope, x);
         #[cfg(feature = "cuda")]
         {
             use super::fused::{self, Kernel};
@@ -167,7 +167,7 @@ impl RopeTable {
 
     /// Rotates `x` `[B, heads, tokens, d]`: pair (a, b) with angle φ → (a·cosφ − b·sinφ, a·sinφ + b·cosφ).
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
-        let _p = profile::scope(Op::Rope, x);
+        let _p = op_times::scope(Op::Rope, x);
         let x = x.contiguous()?;
         let (cos, sin) = if self.cos.dtype() == x.dtype() {
             (self.cos.clone(), self.sin.clone())
