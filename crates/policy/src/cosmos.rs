@@ -47,8 +47,8 @@ use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_cosmos::{Denoiser, DenoiserCondition, DenoiserContext, Layout, MinMax, NoisyLatent};
 use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
-    TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
+    ScoreInput, StepInput, TrackSpec, WamModel,
 };
 use wamachine_vae::WanVae;
 
@@ -205,7 +205,6 @@ pub struct CosmosAdapter {
     karras: KarrasConfig,
     spec: ModelSpec,
     inputs: RawInputs,
-    cuda_graphs: bool,
     #[cfg(feature = "cuda")]
     graphs: Option<BlockGraphs<wamachine_cosmos::StepContext, wamachine_cosmos::Condition>>,
 }
@@ -244,7 +243,6 @@ impl CosmosAdapter {
             stats: None,
             spec,
             inputs,
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
@@ -289,18 +287,25 @@ impl CosmosAdapter {
     /// ([`wamachine_core::graphs`]): eager, the host launches a block's ~31 kernels more slowly
     /// than its small ones run, and the GPU waits. A no-op on the CPU and in builds without the
     /// `cuda` feature.
-    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
-        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+    pub fn with_cuda_graphs(self, on: bool) -> Self {
         #[cfg(feature = "cuda")]
         {
-            self.graphs = self.cuda_graphs.then(|| BlockGraphs::new(&self.spec.device));
+            let graphs = (on && self.spec.device.is_cuda()).then(|| BlockGraphs::new(&self.spec.device));
+            Self { graphs, ..self }
         }
-        self
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = on;
+            self
+        }
     }
 
     /// Whether the block segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        self.cuda_graphs
+        #[cfg(feature = "cuda")]
+        return self.graphs.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
     }
 
     /// The schedule's rounding (bf16 time inputs for the official bf16 inference).
@@ -483,11 +488,10 @@ impl CosmosAdapter {
             karras: self.karras,
             spec: self.spec.clone(),
             inputs: self.inputs.clone(),
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
-        .with_cuda_graphs(self.cuda_graphs)
+        .with_cuda_graphs(self.cuda_graphs())
     }
 }
 
@@ -576,7 +580,7 @@ impl WamModel for CosmosAdapter {
     /// level every field as it is.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
         let Some(encoder) = &self.encoder else {
-            return default_score_inputs(predicted, real);
+            return score_every_field(predicted, real);
         };
         let mut out = vec![ScoreInput {
             name: "state".into(),
@@ -594,20 +598,6 @@ impl WamModel for CosmosAdapter {
         }
         Ok(out)
     }
-}
-
-/// Every field of the real observation, compared as it is ([`WamModel::score_inputs`]'s default).
-fn default_score_inputs(predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-    real.fields()
-        .map(|(name, u)| {
-            Ok(ScoreInput {
-                name: name.to_string(),
-                predicted: predicted.get(name)?.clone(),
-                real: u.clone(),
-                delta: None,
-            })
-        })
-        .collect()
 }
 
 impl Adapter for CosmosAdapter {

@@ -44,8 +44,8 @@ use wamachine_fastwam::{idm, ActionCondition, ActionStep, FastWam, PrefillCache,
 use wamachine_fastwam::{VideoCondition, VideoStep};
 use wamachine_solver::{SchedulePrecision, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
-    TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
+    ScoreInput, StepInput, TrackSpec, WamModel,
 };
 use wamachine_vae::WanVae;
 
@@ -171,7 +171,6 @@ pub struct FastWamAdapter {
     precision: SchedulePrecision,
     spec: ModelSpec,
     inputs: RawInputs,
-    cuda_graphs: bool,
     #[cfg(feature = "cuda")]
     graphs: Option<Graphs>,
 }
@@ -224,7 +223,6 @@ impl FastWamAdapter {
             precision: SchedulePrecision::F32,
             spec,
             inputs,
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
@@ -268,21 +266,27 @@ impl FastWamAdapter {
     /// On a CUDA device, runs every block segment of both experts as a CUDA graph, captured at
     /// its first call ([`wamachine_core::graphs`]): the action expert's 32 tokens make eager
     /// launches host-bound. A no-op on the CPU and in builds without the `cuda` feature.
-    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
-        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+    pub fn with_cuda_graphs(self, on: bool) -> Self {
         #[cfg(feature = "cuda")]
         {
             let device = self.spec.device.clone();
-            self.graphs = self
-                .cuda_graphs
+            let graphs = (on && device.is_cuda())
                 .then(|| Graphs { video: BlockGraphs::new(&device), action: BlockGraphs::new(&device) });
+            Self { graphs, ..self }
         }
-        self
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = on;
+            self
+        }
     }
 
     /// Whether the block segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        self.cuda_graphs
+        #[cfg(feature = "cuda")]
+        return self.graphs.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
     }
 
     /// The schedule's rounding (`Bf16Inputs` for the official bf16 eval).
@@ -345,11 +349,10 @@ impl FastWamAdapter {
             precision: self.precision,
             spec: self.spec.clone(),
             inputs: self.inputs.clone(),
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
-        .with_cuda_graphs(self.cuda_graphs)
+        .with_cuda_graphs(self.cuda_graphs())
     }
 }
 
@@ -485,12 +488,11 @@ impl WamModel for FastWamAdapter {
     /// Profile §5: primary and wrist RGB in [−1, 1] (weights = pixel counts in the profile); at
     /// latent level every field as it is.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        let names: Vec<&str> = match self.encoder {
-            Some(_) => CAMERAS.to_vec(),
-            None => real.fields().map(|(n, _)| n).collect(),
-        };
-        names
-            .into_iter()
+        if self.encoder.is_none() {
+            return score_every_field(predicted, real);
+        }
+        CAMERAS
+            .iter()
             .map(|c| {
                 Ok(ScoreInput {
                     name: c.to_string(),

@@ -125,7 +125,6 @@ pub struct MotusAdapter {
     action_range: Option<Tensor>,
     spec: ModelSpec,
     inputs: RawInputs,
-    cuda_graphs: bool,
     #[cfg(feature = "cuda")]
     graphs: Option<BlockGraphs<StepContext, Condition>>,
 }
@@ -169,7 +168,6 @@ impl MotusAdapter {
             action_range: None,
             spec,
             inputs,
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
@@ -215,18 +213,25 @@ impl MotusAdapter {
     /// On a CUDA device, runs every segment of coupled groups as a CUDA graph, captured at its
     /// first call ([`wamachine_core::graphs`]). A no-op on the CPU and in builds without the
     /// `cuda` feature.
-    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
-        self.cuda_graphs = on && cfg!(feature = "cuda") && self.spec.device.is_cuda();
+    pub fn with_cuda_graphs(self, on: bool) -> Self {
         #[cfg(feature = "cuda")]
         {
-            self.graphs = self.cuda_graphs.then(|| BlockGraphs::new(&self.spec.device));
+            let graphs = (on && self.spec.device.is_cuda()).then(|| BlockGraphs::new(&self.spec.device));
+            Self { graphs, ..self }
         }
-        self
+        #[cfg(not(feature = "cuda"))]
+        {
+            let _ = on;
+            self
+        }
     }
 
     /// Whether the group segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        self.cuda_graphs
+        #[cfg(feature = "cuda")]
+        return self.graphs.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
     }
 
     /// The flow schedule (e.g. `FlowConfig::motus().with_precision(Bf16Linspace)`).
@@ -279,11 +284,10 @@ impl MotusAdapter {
             action_range: self.action_range.clone(),
             spec: self.spec.clone(),
             inputs: self.inputs.clone(),
-            cuda_graphs: false,
             #[cfg(feature = "cuda")]
             graphs: None,
         }
-        .with_cuda_graphs(self.cuda_graphs)
+        .with_cuda_graphs(self.cuda_graphs())
     }
 }
 

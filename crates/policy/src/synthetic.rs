@@ -34,18 +34,7 @@ impl SyntheticScene {
         let mut fields: Vec<FieldSpec> =
             inputs.cameras.iter().map(|c| FieldSpec::new(c.name.clone(), [c.size.0, c.size.1, 3])).collect();
         fields.push(FieldSpec::new("state", [inputs.state_dim]));
-        let config = SyntheticConfig {
-            fields,
-            seed,
-            horizon,
-            speed: 0.15,
-            amplitude: 0.5,
-            action_gain: 0.01,
-            forecast_error: 0.01,
-            bad_forecast_error: 1.0,
-            bad_forecast_prob: 0.3,
-            device: Device::Cpu,
-        };
+        let config = SyntheticConfig { seed, horizon, ..SyntheticConfig::new(fields, Device::Cpu) };
         Self { inputs: inputs.clone(), env: SyntheticEnv::new(config) }
     }
 

@@ -88,7 +88,8 @@ pub use metrics::{
     SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{
-    BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput, TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,
+    TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
 #[cfg(feature = "faults")]

@@ -261,17 +261,23 @@ pub trait WamModel: Send + 'static {
     }
 
     /// The OR consistency components of a predicted and a real observation. Default: every
-    /// field of the real observation, compared as is, with no per-element divisor.
+    /// field of the real observation, compared as is ([`score_every_field`]).
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        real.fields()
-            .map(|(name, u)| {
-                Ok(ScoreInput {
-                    name: name.to_string(),
-                    predicted: predicted.get(name)?.clone(),
-                    real: u.clone(),
-                    delta: None,
-                })
-            })
-            .collect()
+        score_every_field(predicted, real)
     }
+}
+
+/// Every field of `real` against the same field of `predicted`, as they are, with no
+/// per-element divisor.
+pub fn score_every_field(predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
+    real.fields()
+        .map(|(name, u)| {
+            Ok(ScoreInput {
+                name: name.to_string(),
+                predicted: predicted.get(name)?.clone(),
+                real: u.clone(),
+                delta: None,
+            })
+        })
+        .collect()
 }

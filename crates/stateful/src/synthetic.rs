@@ -42,8 +42,14 @@ pub struct SyntheticConfig {
 impl SyntheticConfig {
     /// Defaults for a model's observation fields.
     pub fn for_model(spec: &ModelSpec) -> Self {
+        Self::new(spec.observation.clone(), spec.device.clone())
+    }
+
+    /// Defaults for `fields` on `device`: seed 7, 12 replans, ω 0.15, A 0.5, g 0.01, forecast
+    /// error 0.01 on good replans and 1.0 on a bad 30 %.
+    pub fn new(fields: Vec<FieldSpec>, device: Device) -> Self {
         Self {
-            fields: spec.observation.clone(),
+            fields,
             seed: 7,
             horizon: 12,
             speed: 0.15,
@@ -52,7 +58,7 @@ impl SyntheticConfig {
             forecast_error: 0.01,
             bad_forecast_error: 1.0,
             bad_forecast_prob: 0.3,
-            device: spec.device.clone(),
+            device,
         }
     }
 }

@@ -80,21 +80,12 @@ impl TinySpec {
             rope_w_extrapolation_ratio: 3.0,
             rope_buffers: RopeBuffers::F32,
             layout: Layout {
-                latent_frames: 9,
                 latent_height: side,
                 latent_width: side,
-                conditioning_frames: 4,
-                proprio_frame: Some(1),
-                wrist_frame: Some(2),
-                primary_frame: Some(3),
-                action_frame: 4,
-                future_proprio_frame: Some(5),
-                future_wrist_frame: Some(6),
-                future_primary_frame: Some(7),
-                value_frame: Some(8),
                 action_chunk: task.chunk,
                 action_dim: ACTION_DIM,
                 proprio_dim: PROPRIO_DIM,
+                ..Layout::libero()
             },
             sampler: SamplerConfig { sigma_max: 80.0, sigma_min: 4.0, rho: 7.0, num_stages: 5, noise_seed: 195 },
         }
