@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU machine: the whole issue-9 table in one `run` call (ship `.gpu/` with `carry: [".gpu"]`):
+# GPU machine: the whole GPU table in one `run` call (ship `.gpu/` with `carry: [".gpu"]`):
 #   RUN_BUDGET=570 bash .gpu/run.sh [sections...]
 # Sections (default: all, in this order):
 #   kernels        fused kernels vs their CPU references (gpu_profile kernels); a kernel family
@@ -13,7 +13,7 @@
 #   stateful_<m>   --mode stateful (native + stateful) --replans 50, acceptance FORCED (the
 #                  short form of bench_<m> when device time is scarce)
 #   natural_<m>    the same, --mode stateful, gates NATURAL (seeded random weights' own rates)
-#   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off (finding 1)
+#   nocache_<m>    --mode native --replans 10 with candle's small-upload cache off
 #   eager_<m>      --mode native --replans 20 --no-cuda-graphs (block segments eager: the
 #                  CUDA-graph A/B; every model replays its segments as CUDA graphs by default)
 #   nolt_<m>       --mode native --replans 20 with the cuBLASLt GEMMs off (WAMACHINE_FUSED without
@@ -22,10 +22,12 @@
 #                  per-thread CUDA stream) while the simulated execution (100 ms per chunk) runs
 #   base_<m>       --mode native --replans 20 with .gpu/wamachine-base, an earlier commit's build
 #                  (benches/gpu/pack-base.sh): the same-call A/B of the changes since
+#   basestate_<m>  --mode stateful --replans 20, forced rates, with .gpu/wamachine-base; and
+#   ab_<m>         the same with this build: the native and stateful A/B pair
 #   kprof_<m>      CUPTI kernel trace (libkernelprof.so) of --mode stateful --replans 12, forced
 #                  rates, with the DiT span marker kernels (WAMACHINE_SPAN_MARKERS=1): per-kernel
 #                  GPU time, GPU busy vs idle, kernel vs idle time inside the DiT spans (kprof.py)
-#   profile        gpu_profile profile (phase-A op profile, same-card baseline)
+#   profile        gpu_profile profile (op profile, same-card baseline)
 # Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
 # that fails with it is repeated without). A section is skipped when its estimate no longer
 # fits RUN_BUDGET seconds; skipped sections are listed last (run them in a second call).
@@ -53,7 +55,9 @@ declare -A EST=( [kernels]=45 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [nolt_cosmos]=25 [nolt_fastwam]=35 [nolt_motus]=35
                  [kprof_cosmos]=40 [kprof_fastwam]=50 [kprof_motus]=50
                  [nocache_cosmos]=20 [nocache_fastwam]=25 [nocache_motus]=25
-                 [base_cosmos]=20 [base_fastwam]=30 [base_motus]=35 )
+                 [base_cosmos]=20 [base_fastwam]=30 [base_motus]=35
+                 [basestate_cosmos]=30 [basestate_fastwam]=40 [basestate_motus]=45
+                 [ab_cosmos]=60 [ab_fastwam]=70 [ab_motus]=90 )
 all="kernels gemm guard bench_cosmos bench_fastwam bench_motus eager_fastwam eager_motus concurrent_cosmos concurrent_fastwam natural_cosmos natural_fastwam natural_motus o2a nocache_cosmos nocache_fastwam nocache_motus profile"
 sections="${*:-$all}"
 skipped=""
@@ -95,9 +99,11 @@ for s in $sections; do
     nolt_*) m=${s#nolt_}; nolt=$(echo "${WAMACHINE_FUSED:-attention,softmax,layer_norm,rms_norm,modulate,gated_add,bias_act,rope,split_keys,flash_wide}" | tr , '\n' | grep -vx lt_gemm | paste -sd,)
       WAMACHINE_FUSED="$nolt" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
     base_*) m=${s#base_}; WAM="$BIN/wamachine-base" bench "$s" --model "$m" --mode native --replans 20; rc=$? ;;
+    basestate_*) m=${s#basestate_}; WAM="$BIN/wamachine-base" bench "$s" --model "$m" --mode stateful --replans 20 ${FORCE[$m]}; rc=$? ;;
+    ab_*) m=${s#ab_}; bench "$s" --model "$m" --mode stateful --replans 20 ${FORCE[$m]}; rc=$? ;;
     eager_*) m=${s#eager_}; bench "$s" --model "$m" --mode native --replans 20 --no-cuda-graphs; rc=$? ;;
     # --no-compare: the untimed native reference replan (RMSE) would run on the worker after
-    # each prefix and delay the next replan (run 2 measured that delay as O2A)
+    # each prefix and delay the next replan, and that delay would count as O2A
     concurrent_*) m=${s#concurrent_}; bench "$s" --model "$m" --mode stateful --replans 50 --execution concurrent --exec-ms 100 --no-compare ${FORCE[$m]}; rc=$? ;;
     # kernel trace (CUPTI, libkernelprof.so) of a short forced-rate stateful run: native replans
     # first, then stateful ones; kprof.py prints per-kernel totals and GPU busy/idle per segment

@@ -8,7 +8,7 @@ def load(name):
     p = os.path.join(d, name)
     return json.load(open(p)) if os.path.exists(p) else None
 
-REF = {  # floor, official eager, official compile, target native, target stateful (issue 9)
+REF = {  # floor, official eager, official compile, target native, target stateful
     "cosmos": (42.8, "281–291", "88.2", 56, 25),
     "fastwam": (45.5, "844", "345", 59, 22),
     "motus": (51.0, "1295–1406", "1854", 72, 55),
@@ -41,7 +41,7 @@ def bench_table(kind, title):
     print("| model | mode | GPU ms/replan mean | p50 | p95 | O2A ms mean | p50 | p95 | ×native (GPU) | layer evals/replan | ×native (layers) | GPU/layers − 1 | GPU ms/replan by branch | GPU/cost-weighted layers − 1 | r_RR | skip | r_OR | coverage | action RMSE vs native |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in REF:
-        # run 2 named the (Cosmos-only) concurrent run `concurrent`
+        # the Cosmos-only concurrent section was once named `concurrent`
         j = load(f"{kind}_{m}.json") or (load("concurrent.json") if kind == "concurrent" and m == "cosmos" else None)
         if not j and kind in ("concurrent", "eager", "nolt"):
             continue
@@ -58,7 +58,7 @@ def bench_table(kind, title):
             print(f"| {TITLE[m]} | {k} | {f(g)} | {f(r['gpu_ms_p50'])} | {f(r['gpu_ms_p95'])} | {f(r['o2a_ms'])} | {f(r['o2a_ms_p50'])} | {f(r['o2a_ms_p95'])} | {f(xg,3)} | {f(le,1)} | {f(xl,3)} | {signed(dev)} | {branch_ms(gm.get(k))} | {cost_weighted(gm.get(k))} | {pct(r['r_rr'])} | {pct(r['skip_fraction'])} | {pct(r['r_or'])} | {pct(r['coverage'])} | {'-' if r['action_rmse_vs_native'] is None else format(r['action_rmse_vs_native'], '.3e')} |")
 
 def targets():
-    print("\n### Against issue 9's targets (GPU ms per replan, H100 bf16 batch 1; forced paper rates for stateful)\n")
+    print("\n### Against the targets (GPU ms per replan, H100 bf16 batch 1; forced paper rates for stateful)\n")
     print("| model | FLOP floor | official eager | official torch.compile | target native | **wamachine native** | native / floor | target stateful | **wamachine stateful** | vs official eager | no_tr | no_or | no_rr |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m, (floor, eager, comp, tn, ts) in REF.items():

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU machine: one stage of the tiny model (issue 10, `TrainConfig::shipped_stage(STAGE)`) in one
+# GPU machine: one stage of the tiny model (`TrainConfig::shipped_stage(STAGE)`) in one
 # `run` call (ship the binaries with `carry: [".gpu", ".gpu-train"]`):
 #   STAGE=4 RECIPE_STEPS=2000 TRAIN_BUDGET=560 bash .gpu/train.sh
 #   1. a 60-step smoke run of the stage's recipe measures the seconds per step on this card;

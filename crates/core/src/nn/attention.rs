@@ -304,9 +304,8 @@ pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
 /// GPU with `sms` multiprocessors, and the key tiles per split: a grid that fills at least half
 /// the GPU is not split; otherwise the keys are spread over up to 2 blocks per multiprocessor
 /// (blocks × splits ≤ 2·`sms`; a flash block is small enough for several per SM), every split
-/// non-empty. `(1, key_tiles)` means no split. (Splitting grids of one block per SM as well
-/// measured slower on an H100: Fast-WAM's video attention 0.034 against 0.030 ms, its
-/// cross-attention 0.028 against 0.018.)
+/// non-empty. `(1, key_tiles)` means no split (splitting grids of one block per SM as well is
+/// slower: the merge costs more than the occupancy gains, e.g. at Fast-WAM's video attention).
 #[cfg(any(feature = "cuda", test))]
 pub(crate) fn key_splits(blocks: usize, key_tiles: usize, sms: usize) -> (usize, usize) {
     if key_tiles < 2 || 2 * blocks > sms {

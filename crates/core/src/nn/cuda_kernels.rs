@@ -498,8 +498,7 @@ pub(crate) fn flash_attention(
         (1, nk.div_ceil(FLASH_TILE))
     };
     // 128-row blocks where they still fill every multiprocessor: single segments, D = 128, no
-    // mask (measured on an H100, run 13: 1.25-1.33x faster at Cosmos's shapes, but 1.7x slower
-    // than 64-row blocks with a mask at D = 32 and 64)
+    // mask (faster at Cosmos's shapes; with a mask at D = 32 and 64 the 64-row blocks are)
     let wide = splits == 1
         && counts == [1, 1, 1]
         && d == 128
