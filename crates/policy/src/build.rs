@@ -3,7 +3,7 @@
 //! ([`RandomBackend`]) or a checkpoint (loaded strictly by the official key names), its
 //! encoders, the instruction encoder, dataset statistics, and the WAMachine profile of
 //! `models/<id>.toml` fitted to the built depth ([`fit_profile`]) — as a ready [`WamPolicy`].
-//! Everything at `small` and `tiny` size is embedded: no file is read but a checkpoint.
+//! Everything is embedded (configs, profiles, the tokenizers): no file is read but a checkpoint.
 //!
 //! | size | cosmos | fastwam | motus |
 //! |---|---|---|---|
@@ -45,8 +45,8 @@ const FASTWAM_JSON: &str = include_str!("../../../tests/golden/fastwam/config.js
 const MOTUS_JSON: &str = include_str!("../../../tests/golden/motus/config.json");
 const VAE21_JSON: &str = include_str!("../../../tests/golden/vae21/config.json");
 const VAE22_JSON: &str = include_str!("../../../tests/golden/vae22/config.json");
-/// Word-level T5-style tokenizer (`<pad>` 0, `</s>` 1, `<unk>` 2) covering the prompt templates.
-pub const T5_TOKENIZER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/t5-tokenizer.json");
+/// Word-level T5-style tokenizer (`<pad>` 0, `</s>` 1, `<unk>` 2) covering the prompt templates,
+/// embedded.
 const T5_TOKENIZER_JSON: &str = include_str!("../fixtures/t5-tokenizer.json");
 
 /// Vocabulary of the small text encoders (≥ the tokenizer fixture's 74 ids).
@@ -337,7 +337,8 @@ fn t5_encoder(opts: &BuildOptions, dim: usize) -> Result<T5Encoder> {
 }
 
 fn tokenizer(text_len: usize, clean: Clean) -> Result<TextTokenizer> {
-    Ok(TextTokenizer::from_file(T5_TOKENIZER, TokenizerConfig { text_len, clean })?)
+    let cfg = TokenizerConfig { text_len, clean };
+    Ok(TextTokenizer::from_json(T5_TOKENIZER_JSON, cfg, "fixtures/t5-tokenizer.json")?)
 }
 
 /// A word-level Qwen tokenizer over the fixture's words with the config's vision-token ids

@@ -136,11 +136,25 @@ impl TextTokenizer {
     /// `</s>` and `<pad>` tokens.
     pub fn from_file(path: impl AsRef<Path>, cfg: TokenizerConfig) -> Result<Self, TokenizerError> {
         let path = path.as_ref();
+        let inner = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| TokenizerError::Load { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::new(inner, cfg, path)
+    }
+
+    /// [`from_file`](Self::from_file) of the text of a `tokenizer.json` (e.g. one embedded in the
+    /// binary); `source` names it in errors.
+    pub fn from_json(json: &str, cfg: TokenizerConfig, source: &str) -> Result<Self, TokenizerError> {
+        let path = Path::new(source);
+        let inner = json
+            .parse::<tokenizers::Tokenizer>()
+            .map_err(|e| TokenizerError::Load { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::new(inner, cfg, path)
+    }
+
+    fn new(mut inner: tokenizers::Tokenizer, cfg: TokenizerConfig, path: &Path) -> Result<Self, TokenizerError> {
         if cfg.text_len == 0 {
             return Err(TokenizerError::TextLen(0));
         }
-        let mut inner = tokenizers::Tokenizer::from_file(path)
-            .map_err(|e| TokenizerError::Load { path: path.to_path_buf(), reason: e.to_string() })?;
         // the file's own truncation / padding would change `encode`'s ids: done here instead
         inner
             .with_truncation(None)
