@@ -186,7 +186,7 @@ fn attention(rng: &mut SeededNoise, dev: &Device, cases: &mut Vec<Case>) -> Resu
         ("fastwam action cross 32x129", 1, 24, 32, 129, 128, false),
         ("split masked 40x300 d64", 1, 2, 40, 300, 64, true),
         ("split b2 h3 20x200 d32 mask", 2, 3, 20, 200, 32, true),
-        // grids that fill the GPU but run 64-row blocks (masked, D < 128: 128-row blocks are
+        // grids that fill the GPU but use 64-row blocks (masked, D < 128: 128-row blocks are
         // slower there)
         ("full grid masked 300x200 d64", 1, 48, 300, 200, 64, true),
         ("full grid b2 d32 mask 257x130", 2, 24, 257, 130, 32, true),
