@@ -145,6 +145,11 @@ impl<S: GraphInput, C: GraphInput> BlockGraphs<S, C> {
         Self { device: device.clone(), bound: Mutex::new(None) }
     }
 
+    /// The device the graphs run on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// `blocks(h, layers, step, cond)` from the graph of `layers` (captured at its first call;
     /// `blocks` must make no host reads and no synchronization). The result is in fresh
     /// buffers (the graph rewrites its own at the next replay).

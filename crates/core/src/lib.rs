@@ -10,7 +10,8 @@
 //!   [`json`]: typed config reads whose errors name the field.
 //! - [`layout`]: memory order of strided views; [`device`]: `cpu` / `cuda[:N]` device selection; [`op_times`]: op-level GPU time breakdown;
 //!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture; `graphs`
-//!   (feature `cuda`): a branch's layer segments replayed as CUDA graphs.
+//!   (feature `cuda`): a branch's layer segments replayed as CUDA graphs; [`segments`]: the
+//!   same, or eager, in every build.
 pub mod checkpoint;
 #[cfg(feature = "cuda")]
 pub mod cuda;
@@ -24,6 +25,7 @@ pub mod json;
 pub mod layout;
 pub mod nn;
 pub mod op_times;
+pub mod segments;
 pub mod split;
 
 pub use dit::SplitDit;

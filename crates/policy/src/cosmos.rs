@@ -42,9 +42,12 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
+use wamachine_core::segments::SegmentGraphs;
 use wamachine_core::{Hidden, SplitDit, Stream};
-use wamachine_cosmos::{Denoiser, DenoiserCondition, DenoiserContext, Layout, MinMax, NoisyLatent};
+use wamachine_cosmos::{
+    Condition, Denoiser, DenoiserCondition, DenoiserContext, Layout, MinMax, NoisyLatent, StepContext,
+};
 use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
 use wamachine_stateful::{
     score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
@@ -58,8 +61,6 @@ use crate::error::{PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
 use crate::stats::{check_state, DatasetStats, Range as StatRange};
-#[cfg(feature = "cuda")]
-use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Cosmos observation.
 pub const CAMERAS: [&str; 2] = ["primary", "wrist"];
@@ -197,6 +198,7 @@ impl CosmosEncoder {
 }
 
 /// Cosmos Policy as a [`WamModel`] (module docs).
+#[derive(Clone)]
 pub struct CosmosAdapter {
     denoiser: Denoiser,
     encoder: Option<CosmosEncoder>,
@@ -205,8 +207,7 @@ pub struct CosmosAdapter {
     karras: KarrasConfig,
     spec: ModelSpec,
     inputs: RawInputs,
-    #[cfg(feature = "cuda")]
-    graphs: Option<BlockGraphs<wamachine_cosmos::StepContext, wamachine_cosmos::Condition>>,
+    graphs: SegmentGraphs<StepContext, Condition>,
 }
 
 impl CosmosAdapter {
@@ -243,8 +244,7 @@ impl CosmosAdapter {
             stats: None,
             spec,
             inputs,
-            #[cfg(feature = "cuda")]
-            graphs: None,
+            graphs: SegmentGraphs::new(false, &Device::Cpu),
         }
     }
 
@@ -287,25 +287,14 @@ impl CosmosAdapter {
     /// ([`wamachine_core::graphs`]): eager, the host launches a block's ~31 kernels more slowly
     /// than its small ones run, and the GPU waits. A no-op on the CPU and in builds without the
     /// `cuda` feature.
-    pub fn with_cuda_graphs(self, on: bool) -> Self {
-        #[cfg(feature = "cuda")]
-        {
-            let graphs = (on && self.spec.device.is_cuda()).then(|| BlockGraphs::new(&self.spec.device));
-            Self { graphs, ..self }
-        }
-        #[cfg(not(feature = "cuda"))]
-        {
-            let _ = on;
-            self
-        }
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.graphs = SegmentGraphs::new(on, &self.spec.device);
+        self
     }
 
     /// Whether the block segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        #[cfg(feature = "cuda")]
-        return self.graphs.is_some();
-        #[cfg(not(feature = "cuda"))]
-        false
+        self.graphs.is_on()
     }
 
     /// The schedule's rounding (bf16 time inputs for the official bf16 inference).
@@ -478,21 +467,6 @@ impl CosmosAdapter {
                 .with("wrist", image(&wrist)?),
         ))
     }
-
-    fn rebuild(&self, text: Option<Tensor>) -> Self {
-        Self {
-            denoiser: self.denoiser.clone(),
-            encoder: self.encoder.clone(),
-            text,
-            stats: self.stats.clone(),
-            karras: self.karras,
-            spec: self.spec.clone(),
-            inputs: self.inputs.clone(),
-            #[cfg(feature = "cuda")]
-            graphs: None,
-        }
-        .with_cuda_graphs(self.cuda_graphs())
-    }
 }
 
 impl WamModel for CosmosAdapter {
@@ -533,12 +507,8 @@ impl WamModel for CosmosAdapter {
         ctx: &DenoiserContext,
         cond: &DenoiserCondition,
     ) -> ModelResult<Hidden> {
-        #[cfg(feature = "cuda")]
-        if let Some(g) = &self.graphs {
-            let dit = self.denoiser.dit();
-            return Ok(g.run(&h, layers, &ctx.dit, cond.dit(), |h, l, s, c| dit.blocks(h, l, s, c))?);
-        }
-        Ok(self.denoiser.blocks(h, layers, ctx, cond)?)
+        let dit = self.denoiser.dit();
+        Ok(self.graphs.run(h, layers, &ctx.dit, cond.dit(), |h, l, s, c| dit.blocks(h, l, s, c))?)
     }
 
     fn output(
@@ -611,7 +581,7 @@ impl Adapter for CosmosAdapter {
     }
 
     fn with_instruction(&self, _prompt: &str, text: &Tensor) -> Result<Self> {
-        Ok(self.rebuild(Some(text.clone())))
+        Ok(Self { text: Some(text.clone()), ..self.clone() })
     }
 
     fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {

@@ -38,6 +38,7 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::{DType, Tensor};
+use wamachine_core::segments::SegmentGraphs;
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_fastwam::postprocess::{executable_actions, MinMax};
 use wamachine_fastwam::{idm, ActionCondition, ActionStep, FastWam, PrefillCache, StepInput as DitInput};
@@ -54,8 +55,6 @@ use crate::error::{PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
 use crate::stats::{check_state, DatasetStats};
-#[cfg(feature = "cuda")]
-use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Fast-WAM observation.
 pub const CAMERAS: [&str; 2] = ["primary", "wrist"];
@@ -155,14 +154,8 @@ pub enum FastWamStep {
     Action(ActionStep),
 }
 
-/// CUDA graphs of both experts' block segments ([`FastWamAdapter::with_cuda_graphs`]).
-#[cfg(feature = "cuda")]
-struct Graphs {
-    video: BlockGraphs<VideoStep, VideoCondition>,
-    action: BlockGraphs<ActionStep, ActionCondition>,
-}
-
 /// Fast-WAM-IDM as a [`WamModel`] (module docs).
+#[derive(Clone)]
 pub struct FastWamAdapter {
     model: FastWam,
     encoder: Option<FastWamEncoder>,
@@ -171,8 +164,8 @@ pub struct FastWamAdapter {
     precision: SchedulePrecision,
     spec: ModelSpec,
     inputs: RawInputs,
-    #[cfg(feature = "cuda")]
-    graphs: Option<Graphs>,
+    video_graphs: SegmentGraphs<VideoStep, VideoCondition>,
+    action_graphs: SegmentGraphs<ActionStep, ActionCondition>,
 }
 
 impl FastWamAdapter {
@@ -223,8 +216,8 @@ impl FastWamAdapter {
             precision: SchedulePrecision::F32,
             spec,
             inputs,
-            #[cfg(feature = "cuda")]
-            graphs: None,
+            video_graphs: SegmentGraphs::new(false, &candle_core::Device::Cpu),
+            action_graphs: SegmentGraphs::new(false, &candle_core::Device::Cpu),
         }
     }
 
@@ -266,27 +259,15 @@ impl FastWamAdapter {
     /// On a CUDA device, runs every block segment of both experts as a CUDA graph, captured at
     /// its first call ([`wamachine_core::graphs`]): the action expert's 32 tokens make eager
     /// launches host-bound. A no-op on the CPU and in builds without the `cuda` feature.
-    pub fn with_cuda_graphs(self, on: bool) -> Self {
-        #[cfg(feature = "cuda")]
-        {
-            let device = self.spec.device.clone();
-            let graphs = (on && device.is_cuda())
-                .then(|| Graphs { video: BlockGraphs::new(&device), action: BlockGraphs::new(&device) });
-            Self { graphs, ..self }
-        }
-        #[cfg(not(feature = "cuda"))]
-        {
-            let _ = on;
-            self
-        }
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.video_graphs = SegmentGraphs::new(on, &self.spec.device);
+        self.action_graphs = SegmentGraphs::new(on, &self.spec.device);
+        self
     }
 
     /// Whether the block segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        #[cfg(feature = "cuda")]
-        return self.graphs.is_some();
-        #[cfg(not(feature = "cuda"))]
-        false
+        self.video_graphs.is_on()
     }
 
     /// The schedule's rounding (`Bf16Inputs` for the official bf16 eval).
@@ -307,8 +288,8 @@ impl FastWamAdapter {
     /// with the video steps' buffers when graphs are on.
     fn prefill(&self, latent: &Tensor, cond: &VideoCondition) -> ModelResult<PrefillCache> {
         #[cfg(feature = "cuda")]
-        if let Some(g) = &self.graphs {
-            return Ok(self.model.video().prefill_graphed(&g.video, latent, cond)?);
+        if let Some(g) = self.video_graphs.graphs() {
+            return Ok(self.model.video().prefill_graphed(g, latent, cond)?);
         }
         Ok(self.model.prefill(latent, cond)?)
     }
@@ -338,21 +319,6 @@ impl FastWamAdapter {
             )));
         }
         Ok(latent)
-    }
-
-    fn rebuild(&self, text: Option<Tensor>) -> Self {
-        Self {
-            model: self.model.clone(),
-            encoder: self.encoder.clone(),
-            text,
-            stats: self.stats.clone(),
-            precision: self.precision,
-            spec: self.spec.clone(),
-            inputs: self.inputs.clone(),
-            #[cfg(feature = "cuda")]
-            graphs: None,
-        }
-        .with_cuda_graphs(self.cuda_graphs())
     }
 }
 
@@ -416,19 +382,11 @@ impl WamModel for FastWamAdapter {
         let (video, action) = (self.model.video(), self.model.action());
         match ctx {
             FastWamStep::Video(step) => {
-                #[cfg(feature = "cuda")]
-                if let Some(g) = &self.graphs {
-                    return Ok(g.video.run(&h, layers, step, &cond.video, |h, l, s, c| video.blocks(h, l, s, c))?);
-                }
-                Ok(video.blocks(h, layers, step, &cond.video)?)
+                Ok(self.video_graphs.run(h, layers, step, &cond.video, |h, l, s, c| video.blocks(h, l, s, c))?)
             }
             FastWamStep::Action(step) => {
                 let cond = cond.action.as_ref().ok_or("the action branch ran before its prefill")?;
-                #[cfg(feature = "cuda")]
-                if let Some(g) = &self.graphs {
-                    return Ok(g.action.run(&h, layers, step, cond, |h, l, s, c| action.blocks(h, l, s, c))?);
-                }
-                Ok(action.blocks(h, layers, step, cond)?)
+                Ok(self.action_graphs.run(h, layers, step, cond, |h, l, s, c| action.blocks(h, l, s, c))?)
             }
         }
     }
@@ -515,7 +473,7 @@ impl Adapter for FastWamAdapter {
     }
 
     fn with_instruction(&self, _prompt: &str, text: &Tensor) -> Result<Self> {
-        Ok(self.rebuild(Some(text.clone())))
+        Ok(Self { text: Some(text.clone()), ..self.clone() })
     }
 
     fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {

@@ -33,6 +33,7 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::{DType, Tensor};
+use wamachine_core::segments::SegmentGraphs;
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_motus::{Condition, Frame0Reset, Motus, MotusInput, StepContext, TextContext, VlmFeatures};
 use wamachine_qwen3vl::{Processor, Qwen3VL, RgbImage};
@@ -48,8 +49,6 @@ use crate::error::{model_err, PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
 use crate::stats::{check_state, DatasetStats};
-#[cfg(feature = "cuda")]
-use wamachine_core::graphs::BlockGraphs;
 
 /// Camera names of a raw Motus observation.
 pub const CAMERAS: [&str; 3] = ["head", "left_wrist", "right_wrist"];
@@ -115,6 +114,7 @@ impl MotusEncoders {
 }
 
 /// Motus as a [`WamModel`] (module docs).
+#[derive(Clone)]
 pub struct MotusAdapter {
     model: Motus,
     encoders: Option<MotusEncoders>,
@@ -125,8 +125,7 @@ pub struct MotusAdapter {
     action_range: Option<Tensor>,
     spec: ModelSpec,
     inputs: RawInputs,
-    #[cfg(feature = "cuda")]
-    graphs: Option<BlockGraphs<StepContext, Condition>>,
+    graphs: SegmentGraphs<StepContext, Condition>,
 }
 
 impl MotusAdapter {
@@ -168,8 +167,7 @@ impl MotusAdapter {
             action_range: None,
             spec,
             inputs,
-            #[cfg(feature = "cuda")]
-            graphs: None,
+            graphs: SegmentGraphs::new(false, &candle_core::Device::Cpu),
         }
     }
 
@@ -213,25 +211,14 @@ impl MotusAdapter {
     /// On a CUDA device, runs every segment of coupled groups as a CUDA graph, captured at its
     /// first call ([`wamachine_core::graphs`]). A no-op on the CPU and in builds without the
     /// `cuda` feature.
-    pub fn with_cuda_graphs(self, on: bool) -> Self {
-        #[cfg(feature = "cuda")]
-        {
-            let graphs = (on && self.spec.device.is_cuda()).then(|| BlockGraphs::new(&self.spec.device));
-            Self { graphs, ..self }
-        }
-        #[cfg(not(feature = "cuda"))]
-        {
-            let _ = on;
-            self
-        }
+    pub fn with_cuda_graphs(mut self, on: bool) -> Self {
+        self.graphs = SegmentGraphs::new(on, &self.spec.device);
+        self
     }
 
     /// Whether the group segments run as CUDA graphs.
     pub fn cuda_graphs(&self) -> bool {
-        #[cfg(feature = "cuda")]
-        return self.graphs.is_some();
-        #[cfg(not(feature = "cuda"))]
-        false
+        self.graphs.is_on()
     }
 
     /// The flow schedule (e.g. `FlowConfig::motus().with_precision(Bf16Linspace)`).
@@ -272,22 +259,6 @@ impl MotusAdapter {
             )));
         }
         Ok((latent, enc.vlm_features(prompt, image)?))
-    }
-
-    fn rebuild(&self, instruction: Option<(String, Arc<TextContext>)>) -> Self {
-        Self {
-            model: self.model.clone(),
-            encoders: self.encoders.clone(),
-            instruction,
-            flow: self.flow,
-            latent_frames: self.latent_frames,
-            action_range: self.action_range.clone(),
-            spec: self.spec.clone(),
-            inputs: self.inputs.clone(),
-            #[cfg(feature = "cuda")]
-            graphs: None,
-        }
-        .with_cuda_graphs(self.cuda_graphs())
     }
 }
 
@@ -331,11 +302,7 @@ impl WamModel for MotusAdapter {
         ctx: &StepContext,
         cond: &Condition,
     ) -> ModelResult<Hidden> {
-        #[cfg(feature = "cuda")]
-        if let Some(g) = &self.graphs {
-            return Ok(g.run(&h, layers, ctx, cond, |h, l, s, c| self.model.blocks(h, l, s, c))?);
-        }
-        Ok(self.model.blocks(h, layers, ctx, cond)?)
+        Ok(self.graphs.run(h, layers, ctx, cond, |h, l, s, c| self.model.blocks(h, l, s, c))?)
     }
 
     fn output(
@@ -397,7 +364,7 @@ impl Adapter for MotusAdapter {
 
     fn with_instruction(&self, prompt: &str, text: &Tensor) -> Result<Self> {
         let context = Arc::new(self.model.text_context(text)?);
-        Ok(self.rebuild(Some((prompt.to_string(), context))))
+        Ok(Self { instruction: Some((prompt.to_string(), context)), ..self.clone() })
     }
 
     fn preprocess(&self, raw: &RawObservation, index: u64) -> Result<Observation> {
