@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo build --release --features cuda --bench gpu_profile     # then pack and run on the GPU:
-//! gpu_profile [kernels] [profile] [guard] [o2a] [gemm] [--models cosmos,fastwam,motus] [--reps N]
+//! gpu_profile [kernels] [profile] [guard] [o2a] [gemm] [vae] [--models cosmos,fastwam,motus] [--reps N]
 //!             [--baseline-reps N] [--golden DIR] [--json FILE]
 //! ```
 //! - `kernels`: every fused kernel against its CPU reference (the candle-op composition in f32
@@ -24,12 +24,16 @@
 //!   3-D input) and in alternative forms: a 2-D call, the operands swapped (`w·xᵀ`), M padded
 //!   to a multiple of 128, q/k/v fused into one `N = 3·D` GEMM.
 //!
+//! - `vae`: the VAEs' fused GPU paths (cuDNN convolutions, channel norms): bf16 and f32 on the
+//!   GPU against f32 on the CPU and the golden rows on the small golden configs, then encode /
+//!   decode GPU times at the models' full shapes with the fused paths on and off.
+//!
 //! Without the `cuda` feature this bench only prints how to build it.
 //!
 //! Modules, one per section: `opts` (command line and the section driver), `timing` (timing
 //! and error helpers), `weights` (random weights drawn on the GPU), `kernels` (kernel checks),
 //! `models` (the `profile` section: model profiles), `gemm` (GEMM shapes), `guard` (accuracy guard), `o2a` (O2A
-//! breakdown).
+//! breakdown), `vae` (VAE guard and times).
 
 #[cfg(feature = "cuda")]
 mod gemm;
@@ -45,6 +49,8 @@ mod o2a;
 mod opts;
 #[cfg(feature = "cuda")]
 mod timing;
+#[cfg(feature = "cuda")]
+mod vae;
 #[cfg(feature = "cuda")]
 mod weights;
 

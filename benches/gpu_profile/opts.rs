@@ -13,6 +13,7 @@ use crate::guard::{guard_cosmos, guard_fastwam, guard_motus};
 use crate::kernels::kernels;
 use crate::models::{profile_cosmos, profile_fastwam, profile_motus, summary_line};
 use crate::o2a::o2a;
+use crate::vae;
 use crate::timing::GIB;
 
 pub struct Opts {
@@ -21,6 +22,7 @@ pub struct Opts {
     guard: bool,
     o2a: bool,
     gemm: bool,
+    vae: bool,
     pub models: Vec<String>,
     pub reps: usize,
     pub baseline_reps: usize,
@@ -35,6 +37,7 @@ fn parse_args() -> Result<Opts> {
         guard: false,
         o2a: false,
         gemm: false,
+        vae: false,
         models: vec!["cosmos".into(), "fastwam".into(), "motus".into()],
         reps: 7,
         baseline_reps: 2,
@@ -51,6 +54,7 @@ fn parse_args() -> Result<Opts> {
             "guard" => (o.guard, any) = (true, true),
             "o2a" => (o.o2a, any) = (true, true),
             "gemm" => (o.gemm, any) = (true, true),
+            "vae" => (o.vae, any) = (true, true),
             "all" => (o.kernels, o.profile, o.guard, any) = (true, true, true, true),
             "--models" => o.models = val()?.split(',').map(str::to_string).collect(),
             "--reps" => o.reps = val()?.parse()?,
@@ -135,6 +139,21 @@ pub fn main() -> Result<()> {
     if opts.o2a {
         let section = PerModel { key: "o2a", failed: "O2A", prefix: "o2a ", ok_line: compact_line };
         per_model(&opts, &mut report, &mut summary, section, |m| o2a(&dev, m, &opts))?;
+    }
+    if opts.vae {
+        let sections: [(&str, &dyn Fn() -> Result<Value>); 2] =
+            [("vae_guard", &|| vae::guard(&dev, &opts.golden)), ("vae_timing", &|| vae::timing(&dev, opts.reps))];
+        for (key, run) in sections {
+            match run() {
+                Ok(v) => report[key] = v,
+                Err(e) => {
+                    println!("{key} FAILED: {e:#}");
+                    summary.push(format!("{key}: FAILED {e:#}"));
+                    report[format!("{key}_error")] = json!(format!("{e:#}"));
+                }
+            }
+            save(&opts, &report)?;
+        }
     }
     println!("\n==== summary ({name})");
     for s in &summary {

@@ -38,9 +38,8 @@ impl Module for ResidualBlock {
             Some(conv) => conv.forward(x)?,
             None => x.clone(),
         };
-        let y = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
-        let y = self.conv2.forward(&self.norm2.forward(&y)?.silu()?)?;
-        y + h
+        let y = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        self.conv2.forward_add(&self.norm2.forward_silu(&y)?, &h)
     }
 }
 

@@ -1,11 +1,14 @@
 //! Convolutions on the frame-major layout `[B, T, C, H, W]` used inside this crate.
 //!
-//! candle has no conv3d: [`CausalConv3d`] is built from one conv2d (or, for 1×1 kernels, one
-//! batched matmul) over all frames with every needed temporal tap stacked on the output
-//! channels, followed by a shifted sum over time (spec §7, decomposition with `kt` taps).
+//! candle has no conv3d: on the CPU [`CausalConv3d`] is built from one conv2d (or, for 1×1
+//! kernels, one batched matmul) over all frames with every needed temporal tap stacked on the
+//! output channels, followed by a shifted sum over time (spec §7, decomposition with `kt` taps).
+//! On CUDA the same sum runs as cuDNN conv2ds accumulated in place
+//! ([`wamachine_core::nn::video::causal_conv`]).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use wamachine_core::nn::video;
 
 /// A weight made tap-/row-major by a permutation. Real weights are contiguous and get copied
 /// once here; a strided placeholder (the zero-cost tensors of `MetaBackend`) stays a view, since
@@ -34,6 +37,8 @@ pub(crate) fn conv2d(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> R
 #[derive(Clone, Debug)]
 pub struct Conv2d {
     weight: Tensor,
+    /// `[1, cout, cin, k, k]`: the weight as a one-tap causal conv (a view).
+    taps: Tensor,
     bias: Tensor,
     padding: usize,
     stride: usize,
@@ -43,14 +48,20 @@ impl Conv2d {
     /// Weight `[cout, cin, k, k]` and bias `[cout]` under `vb`.
     pub fn new(cin: usize, cout: usize, k: usize, padding: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get((cout, cin, k, k), "weight")?;
+        let taps = weight.unsqueeze(0)?;
         let bias = vb.get(cout, "bias")?.reshape((cout, 1, 1))?;
-        Ok(Self { weight, bias, padding, stride })
+        Ok(Self { weight, taps, bias, padding, stride })
     }
 }
 
 impl Module for Conv2d {
     /// `x` [N, Cin, H, W] → [N, Cout, H', W'].
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let frames = x.reshape((n, 1, c, h, w))?;
+        if let Some(y) = video::causal_conv(&frames, &self.taps, &self.bias, None, self.padding, self.stride)? {
+            return y.squeeze(1);
+        }
         conv2d(x, &self.weight, self.padding, self.stride)?.broadcast_add(&self.bias)
     }
 }
@@ -84,9 +95,22 @@ impl CausalConv3d {
     }
 }
 
+impl CausalConv3d {
+    /// `conv(x) + residual` (the residual block's last conv and its shortcut), fused on CUDA.
+    pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, Some(residual), self.padding, 1)? {
+            return Ok(y);
+        }
+        self.forward(x)? + residual
+    }
+}
+
 impl Module for CausalConv3d {
     /// `x` [B, T, Cin, H, W] → [B, T, Cout, H', W'].
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, self.padding, 1)? {
+            return Ok(y);
+        }
         let (b, t, cin, h, w) = x.dims5()?;
         let (kt, cout, _, kh, kw) = self.taps.dims5()?;
         let first = kt.saturating_sub(t);

@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
+use wamachine_core::nn::video;
 
 /// `y = x / max(‖x‖₂, 1e-12) · √C · γ`, the norm over the channels at each position; no mean
 /// subtraction, no bias. Works on `[.., C, H, W]` (the channel axis is the third from last),
@@ -26,8 +27,22 @@ impl RmsNorm {
     }
 }
 
+impl RmsNorm {
+    /// `SiLU(RMS_norm(x))`, the pair before every conv of the residual blocks and heads; one
+    /// fused pass on CUDA.
+    pub fn forward_silu(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = video::channel_rms_norm(x, &self.scale, true)? {
+            return Ok(y);
+        }
+        self.forward(x)?.silu()
+    }
+}
+
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = video::channel_rms_norm(x, &self.scale, false)? {
+            return Ok(y);
+        }
         let dtype = x.dtype();
         let channels = match x.rank() {
             r @ 4.. => r - 3,

@@ -15,10 +15,14 @@ use super::fused::GroupRows;
 const NORM_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/norm.ptx"));
 const ELEMENTWISE_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/elementwise.ptx"));
 const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
+const CHANNEL_NORM_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/channel_norm.ptx"));
+const CHANNEL_BIAS_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/channel_bias.ptx"));
 
 const NORM_MODULE: &str = "wamachine_norm";
 const ELEMENTWISE_MODULE: &str = "wamachine_elementwise";
 const FLASH_MODULE: &str = "wamachine_flash_attn";
+const CHANNEL_NORM_MODULE: &str = "wamachine_channel_norm";
+const CHANNEL_BIAS_MODULE: &str = "wamachine_channel_bias";
 
 /// Largest row the norm kernels hold in registers (128 threads × 32).
 pub const MAX_NORM_DIM: usize = 4096;
@@ -274,6 +278,70 @@ fn bias_act_t<T: CudaDType + DeviceRepr>(x: &Tensor, bias: &Tensor, act: u32) ->
     b.arg(&xv).arg(&bv).arg(&mut out).arg(&d32).arg(&act);
     unsafe { b.launch(grid_rows_cols(rows, d, 256)) }.w()?;
     Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// `act(x / max(‖x‖₂, 1e-12) · scale)` over the channel axis of `x` [N, C, P] (contiguous, f32
+/// or bf16), `scale` [C] f32 contiguous; `act` SiLU when `silu`, else identity.
+pub(crate) fn channel_rms_norm(x: &Tensor, scale: &Tensor, n: usize, c: usize, p: usize, silu: bool) -> Result<Tensor> {
+    by_dtype!(x.dtype(), channel_rms_norm_t(x, scale, n, c, p, silu))
+}
+
+fn channel_rms_norm_t<T: CudaDType + DeviceRepr>(
+    x: &Tensor,
+    scale: &Tensor,
+    n: usize,
+    c: usize,
+    p: usize,
+    silu: bool,
+) -> Result<Tensor> {
+    let dev = cuda_device(x)?;
+    let (xs, xl) = x.storage_and_layout();
+    let (ss, sl) = scale.storage_and_layout();
+    let (xv, sv) = (view::<T>(&xs, xl)?, view::<f32>(&ss, sl)?);
+    let mut out = unsafe { dev.alloc::<T>(n * c * p)? };
+    let f = dev.get_or_load_custom_func(
+        &format!("channel_rms_norm_{}", suffix(x.dtype())?),
+        CHANNEL_NORM_MODULE,
+        CHANNEL_NORM_PTX,
+    )?;
+    let (c32, p64, positions, silu32) = (c as u32, p as u64, (n * p) as u64, silu as u32);
+    let mut b = f.builder();
+    b.arg(&xv).arg(&sv).arg(&mut out).arg(&c32).arg(&p64).arg(&positions).arg(&silu32);
+    let cfg = LaunchConfig { grid_dim: ((n * p).div_ceil(256) as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(wrap(out, &dev, x.shape().clone()))
+}
+
+/// In place on `y` [N, C, P] (a fresh contiguous buffer): `y += bias[c] (+ residual)`; `bias`
+/// [C] and `residual` [N, C, P] contiguous in `y`'s dtype.
+pub(crate) fn channel_bias_add<T: CudaDType + DeviceRepr + candle_core::WithDType>(
+    dev: &CudaDevice,
+    y: &mut CudaSlice<T>,
+    bias: &Tensor,
+    residual: Option<&Tensor>,
+    c: usize,
+    p: usize,
+) -> Result<()> {
+    let (bs, bl) = bias.storage_and_layout();
+    let bv = view::<T>(&bs, bl)?;
+    let rs = residual.map(|r| r.storage_and_layout());
+    let rv = match &rs {
+        Some((s, l)) => view::<T>(s, l)?,
+        None => view::<T>(&bs, bl)?,
+    };
+    let f = dev.get_or_load_custom_func(
+        &format!("channel_bias_add_{}", suffix(T::DTYPE)?),
+        CHANNEL_BIAS_MODULE,
+        CHANNEL_BIAS_PTX,
+    )?;
+    let n = y.len();
+    let (c32, p64, n64, has_residual) = (c as u32, p as u64, n as u64, u32::from(residual.is_some()));
+    let mut b = f.builder();
+    b.arg(y).arg(&bv).arg(&rv).arg(&has_residual);
+    b.arg(&c32).arg(&p64).arg(&n64);
+    let cfg = LaunchConfig { grid_dim: (n.div_ceil(256) as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(())
 }
 
 /// Whether a tensor of `elem_bytes`-byte elements with layout `l` starts on a 16-byte boundary

@@ -44,10 +44,15 @@ pub enum Kernel {
     /// Flash attention on grids that fill the GPU: 128 query rows per block, each warp two
     /// 16-row MMA tiles that share every K/V fragment it reads (Cosmos's 1764 tokens).
     FlashWide = 1024,
+    /// Convolutions of the video VAEs through cuDNN: a causal conv3d as its temporal taps
+    /// accumulated in place, bias and residual in one pass after them.
+    Conv = 2048,
+    /// The VAEs' RMS norm over the channel axis, fused with the SiLU that follows it.
+    ChannelNorm = 4096,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 11] = [
+    pub const ALL: [Kernel; 13] = [
         Kernel::FlashAttention,
         Kernel::Softmax,
         Kernel::LayerNorm,
@@ -59,6 +64,8 @@ impl Kernel {
         Kernel::LtGemm,
         Kernel::SplitKeys,
         Kernel::FlashWide,
+        Kernel::Conv,
+        Kernel::ChannelNorm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -74,6 +81,8 @@ impl Kernel {
             Kernel::LtGemm => "lt_gemm",
             Kernel::SplitKeys => "split_keys",
             Kernel::FlashWide => "flash_wide",
+            Kernel::Conv => "conv",
+            Kernel::ChannelNorm => "channel_norm",
         }
     }
 

@@ -13,6 +13,8 @@ pub mod adaln;
 pub mod attention;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda_kernels;
+#[cfg(feature = "cuda")]
+mod cudnn;
 pub mod fused;
 pub mod linear;
 #[cfg(feature = "cuda")]
@@ -21,6 +23,7 @@ pub mod norm;
 pub mod patch;
 pub mod rope;
 pub mod timestep;
+pub mod video;
 pub mod wan;
 
 pub use activation::Activation;
