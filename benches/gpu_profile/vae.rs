@@ -55,6 +55,19 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
                     out.insert(format!("{key}.rel"), e);
                     out.insert(format!("{key}.max_rel"), m);
                 }
+                // the resumable encode: the first 5 frames as a prefix, the rest resumed
+                if x.dim(2)? > 5 {
+                    set_vae_kernels(on);
+                    let xd = x.to_device(dev)?.to_dtype(dtype)?;
+                    let (_, state) = vae.encode_prefix(&xd.narrow(2, 0, 5)?)?;
+                    let (rest, _) = vae.encode_resume(&state, &xd.narrow(2, 5, xd.dim(2)? - 5)?)?;
+                    set_vae_kernels(true);
+                    let whole = mu.narrow(2, 2, mu.dim(2)? - 2)?;
+                    let (e, m) = rel_err(&rest, &whole)?;
+                    let key = format!("{id} {case} resumed vs whole encode {label}");
+                    println!("  {key:<40} rel {e:.3e}  max|d|/max|ref| {m:.3e}");
+                    out.insert(format!("{key}.rel"), e);
+                }
                 if label == "f32" {
                     for (row, gpu) in [("enc.mu", &mu), ("dec.out", &video)] {
                         let (e, m) = rel_err(gpu, g.tensor(&format!("{case}.{row}"))?)?;
@@ -124,6 +137,32 @@ pub fn timing(dev: &Device, reps: usize) -> Result<Value> {
             );
             rows.push(row);
         }
+        if version == "wan21" {
+            rows.push(resumed_encode(dev, &vae, reps)?);
+        }
     }
     Ok(Value::Array(rows))
+}
+
+/// Cosmos's conditioning encode with the cached prefix: the causal state after the 5 constant
+/// frames (blank frame, blank proprio slot) computed once, then each call encodes the 8 camera
+/// frames (4 × wrist, 4 × primary) — the stateful encoder of the policy.
+fn resumed_encode(dev: &Device, vae: &WanVae, reps: usize) -> Result<Value> {
+    let mut rng = SeededNoise::new(12);
+    let video = rng.standard_normal((1, 3, 13, 224, 224), dev)?.to_dtype(DType::BF16)?.clamp(-1f32, 1f32)?;
+    let (prefix, rest) = (video.narrow(2, 0, 5)?.zeros_like()?, video.narrow(2, 5, 8)?);
+    let (_, state) = vae.encode_prefix(&prefix)?;
+    let name = "wan21 encode 8f after a cached 5f prefix";
+    let mut row = json!({ "name": name, "shape": [1, 3, 8, 224, 224] });
+    for (label, on) in [("fused", true), ("unfused", false)] {
+        set_vae_kernels(on);
+        cuda::reset_peak_memory(dev)?;
+        let r = gpu_ms(dev, 2, reps, || Ok(vae.encode_resume(&state, &rest).map(|_| ())?));
+        set_vae_kernels(true);
+        let (median, all) = r?;
+        row[label] = json!({ "gpu_ms": median, "gpu_ms_min": min(&all), "gpu_ms_all": all,
+                             "peak_pool_bytes": cuda::memory(dev)?.peak_used_bytes });
+    }
+    println!("  {:<30} fused {:8.2} ms   candle composition {:8.2} ms", name, row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]);
+    Ok(row)
 }

@@ -181,7 +181,20 @@ impl Report {
 
     /// Compares `actual` with the golden tensor `name` and records pass/fail.
     pub fn check(&mut self, golden: &Golden, name: &str, actual: &Tensor, kind: Kind) -> Result<(), GoldenError> {
-        let expected = golden.tensor(name)?;
+        self.check_as(golden, name, name, actual, kind)
+    }
+
+    /// Compares `actual` with the golden tensor `expected` and records it as row `name`: a
+    /// second way of computing a recorded tensor (e.g. `fm.z.resumed` against `fm.z`).
+    pub fn check_as(
+        &mut self,
+        golden: &Golden,
+        name: &str,
+        expected: &str,
+        actual: &Tensor,
+        kind: Kind,
+    ) -> Result<(), GoldenError> {
+        let expected = golden.tensor(expected)?;
         let tol = self.tolerances.for_kind(kind);
         let row = match compare(actual, expected) {
             Ok((max_abs, rel)) => Row {
@@ -321,6 +334,22 @@ mod tests {
         assert_eq!(compare(&nan, &b).unwrap().1, f64::INFINITY);
         let t = Tolerances { single: 2e-5 };
         assert_eq!(t.for_kind(Kind::Trajectory), 2e-4);
+    }
+
+    #[test]
+    fn check_as_records_a_row_of_its_own() {
+        let d = &Device::Cpu;
+        let z = Tensor::new(&[3f32, 4.], d).unwrap();
+        let tensors = HashMap::from([("z".to_string(), z.clone())]);
+        let golden = Golden { dir: PathBuf::from("g"), tensors, config: serde_json::Value::Null };
+        let mut report = Report::new(&golden, Tolerances::default());
+        let off = Tensor::new(&[3f32, 4.5], d).unwrap();
+        report.check_as(&golden, "z.other", "z", &off, Kind::Trajectory).unwrap();
+        let rows: Vec<_> = report.rows().map(|(n, r)| (n, r.status.clone(), r.rel_l2)).collect();
+        assert_eq!(rows, [("z", Status::NotSupported, None), ("z.other", Status::Failed, Some(0.1))]);
+        report.check_as(&golden, "z.again", "z", &z, Kind::SingleCall).unwrap();
+        assert_eq!(report.count(Status::Passed), 1);
+        assert!(report.check_as(&golden, "y.other", "y", &z, Kind::SingleCall).is_err());
     }
 
     #[test]

@@ -11,7 +11,10 @@
 //!   on the encoder; no Rust codec reproduces PIL's). The Wan2.1 VAE encodes a
 //!   `[1, 3, 1 + 4k, 224, 224]` video: one blank frame, then 4 identical frames per latent slot —
 //!   1 blank (proprio), 4 × wrist, 4 × primary; "blank" is 0 in the [−1, 1] space; k = 3 gives
-//!   the 4 conditioning latents.
+//!   the 4 conditioning latents. Frame 0 and the proprio slot are blank at every observation:
+//!   the VAE's causal state after them is encoded once per image size and device
+//!   ([`WanVae::encode_prefix`]) and each observation encodes only the camera frames after it
+//!   ([`WanVae::encode_resume`]), with the latents of the whole video (exactly).
 //! - `Dct` (the models trained on the reacher, `crates/sim`): camera frames in [0, 1] as
 //!   rendered, each coded by the block DCT ([`crate::dct`]) into its latent slot.
 //!
@@ -40,9 +43,9 @@
 //! tests.
 
 use std::ops::Range;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, DeviceLocation, Tensor};
 use wamachine_core::segments::SegmentGraphs;
 use wamachine_core::{Hidden, SplitDit, Stream};
 use wamachine_cosmos::{
@@ -53,7 +56,7 @@ use wamachine_stateful::{
     score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
     ScoreInput, StepInput, TrackSpec, WamModel,
 };
-use wamachine_vae::WanVae;
+use wamachine_vae::{EncodeState, WanVae};
 
 use crate::adapter::{Adapter, Camera, RawInputs};
 use crate::dct::DctCodec;
@@ -197,11 +200,55 @@ impl CosmosEncoder {
     }
 }
 
+/// What the VAE conditioning video's blank prefix is encoded for: its latent slots and the
+/// image size and device (the dtype is the VAE's).
+#[derive(Clone, Debug, PartialEq)]
+struct PrefixKey {
+    slots: usize,
+    size: (usize, usize),
+    device: DeviceLocation,
+}
+
+/// The latents of a blank prefix and the VAE's causal state after it.
+struct Prefix {
+    latents: Tensor,
+    state: EncodeState,
+}
+
+/// The blank prefix of the VAE conditioning video per [`PrefixKey`], encoded on first use and
+/// shared by every clone of the adapter (forked policies on other threads included).
+#[derive(Default)]
+struct BlankPrefix {
+    entries: Mutex<Vec<(PrefixKey, Arc<Prefix>)>>,
+}
+
+impl BlankPrefix {
+    /// The entry of `key`, from `encode` on first use; the lock is held while it runs, so
+    /// concurrent first uses wait for one encode.
+    fn get(&self, key: PrefixKey, encode: impl FnOnce() -> ModelResult<Prefix>) -> ModelResult<Arc<Prefix>> {
+        let mut entries = self.entries.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some((_, entry)) = entries.iter().find(|(k, _)| *k == key) {
+            return Ok(entry.clone());
+        }
+        let entry = Arc::new(encode()?);
+        entries.push((key, entry.clone()));
+        Ok(entry)
+    }
+}
+
+/// The first latent slot of the video (`1..slots`) that shows a camera: frame 0 and the slots
+/// before it are blank at every observation.
+fn first_camera_slot(layout: &Layout, slots: usize) -> Option<usize> {
+    [layout.wrist_frame, layout.primary_frame].into_iter().flatten().filter(|s| (1..slots).contains(s)).min()
+}
+
 /// Cosmos Policy as a [`WamModel`] (module docs).
 #[derive(Clone)]
 pub struct CosmosAdapter {
     denoiser: Denoiser,
     encoder: Option<CosmosEncoder>,
+    /// The VAE encoder's blank prefix (module docs), emptied with every new encoder.
+    blank_prefix: Arc<BlankPrefix>,
     text: Option<Tensor>,
     stats: Option<Stats>,
     karras: KarrasConfig,
@@ -240,6 +287,7 @@ impl CosmosAdapter {
             karras: cfg.sampler.karras(),
             denoiser,
             encoder: None,
+            blank_prefix: Arc::default(),
             text: None,
             stats: None,
             spec,
@@ -268,6 +316,7 @@ impl CosmosAdapter {
             frame_max: encoder.frame_max(),
         };
         self.encoder = Some(encoder);
+        self.blank_prefix = Arc::default();
         Ok(self)
     }
 
@@ -361,31 +410,49 @@ impl CosmosAdapter {
         }
     }
 
-    /// The pixel video of an observation: a blank frame, then 4 frames per latent slot `1..slots`.
-    fn video(&self, observation: &Observation, slots: usize) -> ModelResult<Tensor> {
+    /// The pixel video of an observation over the latent slots `slots`: slot 0 is one blank
+    /// frame, every later slot 4 frames.
+    fn video(&self, observation: &Observation, slots: Range<usize>) -> ModelResult<Tensor> {
         let layout = self.layout();
         let primary = observation.get("primary")?;
         let wrist = observation.get("wrist")?;
         let blank = primary.zeros_like()?;
-        let mut frames = vec![blank.clone()];
-        for slot in 1..slots {
-            let content = if Some(slot) == layout.wrist_frame {
-                wrist
-            } else if Some(slot) == layout.primary_frame {
-                primary
-            } else {
-                &blank
+        let mut frames = Vec::new();
+        for slot in slots {
+            let content = match slot {
+                0 => &blank,
+                s if Some(s) == layout.wrist_frame => wrist,
+                s if Some(s) == layout.primary_frame => primary,
+                _ => &blank,
             };
-            frames.extend(std::iter::repeat_n(content.clone(), 4));
+            frames.extend(std::iter::repeat_n(content.clone(), if slot == 0 { 1 } else { 4 }));
         }
         Ok(Tensor::stack(&frames, 1)?.unsqueeze(0)?)
+    }
+
+    /// The VAE latents of an observation's video over the latent slots `0..slots`: the blank
+    /// prefix's from [`BlankPrefix`], the rest encoded after its state; equal to encoding the
+    /// whole video. Without a camera slot the whole video is encoded.
+    fn vae_encode(&self, vae: &WanVae, observation: &Observation, slots: usize) -> ModelResult<Tensor> {
+        let Some(first) = first_camera_slot(self.layout(), slots) else {
+            return Ok(vae.encode(&self.video(observation, 0..slots)?)?);
+        };
+        let rest = self.video(observation, first..slots)?;
+        let (_, _, _, h, w) = rest.dims5()?;
+        let key = PrefixKey { slots: first, size: (h, w), device: rest.device().location() };
+        let prefix = self.blank_prefix.get(key, || {
+            let (latents, state) = vae.encode_prefix(&self.video(observation, 0..first)?)?;
+            Ok(Prefix { latents, state })
+        })?;
+        let (tail, _) = vae.encode_resume(&prefix.state, &rest)?;
+        Ok(Tensor::cat(&[&prefix.latents, &tail], 2)?)
     }
 
     /// The VAE's conditioning latents, checked against the layout.
     fn vae_latents(&self, vae: &WanVae, observation: &Observation) -> ModelResult<Tensor> {
         let layout = self.layout();
         let slots = layout.conditioning_frames;
-        let latents = vae.encode(&self.video(observation, slots)?)?;
+        let latents = self.vae_encode(vae, observation, slots)?;
         let (_, _, t, h, w) = latents.dims5()?;
         if (t, h, w) != (slots, layout.latent_height, layout.latent_width) {
             return Err(ModelError::msg(format!(
@@ -414,7 +481,7 @@ impl CosmosAdapter {
             return Ok(None);
         };
         // off the O2A path: ψ runs while the actions execute
-        let z = vae.encode(&self.video(current, self.forecast_slots())?)?;
+        let z = self.vae_encode(vae, current, self.forecast_slots())?;
         // spec §6 readout: pre-injection latents back on frames 0, 1, 4, 5; decode up to the
         // last future image slot (the VAE is causal, later frames do not matter)
         let keep = [Some(0), layout.proprio_frame, Some(layout.action_frame), layout.future_proprio_frame];
@@ -649,6 +716,53 @@ mod tests {
         data[..32 * 256 * 3].iter_mut().for_each(|v| *v = 255.0);
         let out = Preprocess::libero().image(&Image::new(256, 256, 3, data).unwrap()).unwrap();
         assert_eq!((out.at(223, 100, 0), out.at(0, 100, 0)), (1.0, -1.0));
+    }
+
+    #[test]
+    fn blank_prefix_ends_at_the_first_camera_slot() {
+        let mut layout = Layout::libero();
+        assert_eq!(first_camera_slot(&layout, 4), Some(2));
+        assert_eq!(first_camera_slot(&layout, 3), Some(2));
+        assert_eq!(first_camera_slot(&layout, 2), None);
+        // no proprio slot before the cameras: the prefix is frame 0 alone
+        (layout.proprio_frame, layout.wrist_frame, layout.primary_frame) = (None, Some(1), Some(2));
+        assert_eq!(first_camera_slot(&layout, 4), Some(1));
+        (layout.wrist_frame, layout.primary_frame) = (None, None);
+        assert_eq!(first_camera_slot(&layout, 4), None);
+    }
+
+    /// The conditioning latents (and ψ's 6-slot encode) from the cached blank prefix plus the
+    /// resumed camera frames equal the plain encode of the whole video, on every observation;
+    /// the prefix is encoded once and shared by the adapter's clones.
+    #[test]
+    fn vae_latents_after_the_cached_prefix_equal_the_plain_encode() {
+        use crate::build::{self, BuildOptions, Size};
+        use wamachine_core::golden::compare;
+        let built = build::cosmos(&BuildOptions::cpu(Size::Small, 5)).unwrap();
+        let adapter = built.policy.adapter().clone();
+        let Some(CosmosEncoder::Vae { vae, preprocess }) = adapter.encoder() else { panic!("a VAE encoder") };
+        let s = preprocess.size;
+        let image = |seed| wamachine_solver::SeededNoise::new(seed).standard_normal(&[3, s, s], &Device::Cpu).unwrap();
+        let fork = adapter.clone();
+        for (step, model) in [(0, &adapter), (1, &fork), (2, &adapter)] {
+            let obs = Observation::new(step)
+                .with("primary", image(2 * step).tanh().unwrap())
+                .with("wrist", image(2 * step + 1).tanh().unwrap());
+            let (conditioning, forecast) = (model.layout().conditioning_frames, model.forecast_slots());
+            for (slots, cached) in [
+                (conditioning, model.conditioning(&obs).unwrap()),
+                (forecast, model.vae_encode(vae, &obs, forecast).unwrap()),
+            ] {
+                let plain = vae.encode(&model.video(&obs, 0..slots).unwrap()).unwrap();
+                assert_eq!(cached.dims(), &[1, 16, slots, 4, 4]);
+                let (max_abs, rel) = compare(&cached, &plain).unwrap();
+                println!("observation {step}, {slots} slots: max_abs {max_abs:.2e}, rel {rel:.2e}");
+                assert!(rel <= 1e-6, "observation {step}, {slots} slots: rel {rel:.3e}");
+            }
+        }
+        let entries = adapter.blank_prefix.entries.lock().unwrap();
+        assert_eq!(entries.len(), 1, "one prefix (2 slots, 32×32, CPU) for both encodes and both clones");
+        assert_eq!((entries[0].0.slots, entries[0].1.state.frames()), (2, 5));
     }
 
     #[test]

@@ -5,6 +5,7 @@ use candle_nn::VarBuilder;
 
 use crate::conv::{CausalConv3d, Conv2d};
 use crate::norm::RmsNorm;
+use crate::resume::{FeatCache, Resumable};
 
 /// `x + residual(x)` with `residual = RMS → SiLU → CausalConv3d k3 → RMS → SiLU → (Dropout) →
 /// CausalConv3d k3` and a 1×1×1 CausalConv3d shortcut when the width changes (spec §2).
@@ -43,6 +44,18 @@ impl Module for ResidualBlock {
     }
 }
 
+impl Resumable for ResidualBlock {
+    /// The two k3 convs carry their tails (the 1×1×1 shortcut reads one frame).
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        let h = match &self.shortcut {
+            Some(conv) => conv.forward(x)?,
+            None => x.clone(),
+        };
+        let y = self.conv1.forward_cached(&self.norm1.forward_silu(x)?, cache)?;
+        self.conv2.forward_cached(&self.norm2.forward_silu(&y)?, cache)? + h
+    }
+}
+
 /// Single-head self-attention over the `H·W` positions of each frame (spec §2): RMS (images) →
 /// 1×1 `to_qkv` → `softmax(q kᵀ/√C) v` → 1×1 `proj` → `+ x`. The attention itself runs in f32.
 #[derive(Clone, Debug)]
@@ -78,5 +91,12 @@ impl Module for AttentionBlock {
         // out[c, i] = Σ_j v[c, j] · attn[i, j]
         let out = v.matmul(&attn.transpose(1, 2)?)?.to_dtype(x.dtype())?.reshape((n, c, h, w))?;
         self.proj.forward(&out)?.reshape((b, t, c, h, w))? + x
+    }
+}
+
+impl Resumable for AttentionBlock {
+    /// Per frame: nothing carries over.
+    fn forward_cached(&self, x: &Tensor, _cache: &mut FeatCache) -> Result<Tensor> {
+        self.forward(x)
     }
 }

@@ -10,6 +10,7 @@ use crate::conv::CausalConv3d;
 use crate::norm::RmsNorm;
 use crate::rearrange::{AvgDown3d, DupUp3d};
 use crate::resample::Resample;
+use crate::resume::{FeatCache, Resumable};
 use crate::trace::Trace;
 
 /// `Down_ResidualBlock` (Wan2.2 encoder level): `[ResidualBlock × n, Resample?](x) + AvgDown3D(x)`.
@@ -28,6 +29,22 @@ impl Module for DownLevel {
         }
         if let Some(r) = &self.resample {
             y = r.forward(&y)?;
+        }
+        y + self.shortcut.forward(x)?
+    }
+}
+
+impl Resumable for DownLevel {
+    /// The AvgDown3D shortcut needs no state: the frames after a `1 + 4k`-frame prefix start
+    /// at an odd index of every level's sequence and come in even counts, so its pairs
+    /// `(x_{2j−1}, x_{2j})` (one zero frame in front) never straddle the boundary.
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        let mut y = x.clone();
+        for block in &self.blocks {
+            y = block.forward_cached(&y, cache)?;
+        }
+        if let Some(r) = &self.resample {
+            y = r.forward_cached(&y, cache)?;
         }
         y + self.shortcut.forward(x)?
     }
@@ -79,6 +96,19 @@ impl Module for Layer {
     }
 }
 
+impl Resumable for Layer {
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        match self {
+            Self::Residual(m) => m.forward_cached(x, cache),
+            Self::Resample(m) => m.forward_cached(x, cache),
+            Self::Down(m) => m.forward_cached(x, cache),
+            Self::Up(_) => {
+                candle_core::bail!("resumable forward: an up level belongs to the decoder, which does not resume")
+            }
+        }
+    }
+}
+
 /// `head`: RMS_norm (`head.0`) → SiLU → CausalConv3d k3 (`head.2`).
 #[derive(Clone, Debug)]
 pub struct Head {
@@ -98,8 +128,20 @@ impl Module for Head {
     }
 }
 
+impl Resumable for Head {
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        self.conv.forward_cached(&self.norm.forward_silu(x)?, cache)
+    }
+}
+
+/// An encoder stage: the plain forward and the one that resumes.
+type EncoderStage = dyn Resumable + Send + Sync;
+
+/// A decoder stage.
+type DecoderStage = dyn Module + Send + Sync;
+
 /// `middle`: ResidualBlock, AttentionBlock, ResidualBlock at width `c`.
-fn middle(c: usize, vb: VarBuilder) -> Result<[Box<dyn Module + Send + Sync>; 3]> {
+fn middle(c: usize, vb: VarBuilder) -> Result<[Box<EncoderStage>; 3]> {
     Ok([
         Box::new(ResidualBlock::new(c, c, vb.pp(0))?),
         Box::new(AttentionBlock::new(c, vb.pp(1))?),
@@ -108,12 +150,12 @@ fn middle(c: usize, vb: VarBuilder) -> Result<[Box<dyn Module + Send + Sync>; 3]
 }
 
 /// A stage list run in order, each output recorded as `{prefix}.{name}`.
-struct Stages {
+struct Stages<S: ?Sized> {
     prefix: &'static str,
-    stages: Vec<(String, Box<dyn Module + Send + Sync>)>,
+    stages: Vec<(String, Box<S>)>,
 }
 
-impl Stages {
+impl<S: Module + ?Sized> Stages<S> {
     fn forward(&self, x: &Tensor, trace: &mut Trace) -> Result<Tensor> {
         let mut x = x.clone();
         for (name, stage) in &self.stages {
@@ -122,16 +164,12 @@ impl Stages {
         }
         Ok(x)
     }
-
-    fn iter(&self) -> impl Iterator<Item = (&str, &dyn Module)> {
-        self.stages.iter().map(|(n, s)| (n.as_str(), s.as_ref() as &dyn Module))
-    }
 }
 
 /// `Encoder3d`: conv1 → downsamples → middle → head; `[B, T, Cin, H, W]` (Cin = 3, or 12 after
 /// patchify) → `2·z_dim` moments at `[B, 1 + (T−1)/s_t, 2z, H/s, W/s]` (frame-major layout).
 pub struct Encoder {
-    stages: Stages,
+    stages: Stages<EncoderStage>,
 }
 
 impl Encoder {
@@ -139,7 +177,7 @@ impl Encoder {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let dims = cfg.encoder_dims();
         let cin = 3 * cfg.patch_size() * cfg.patch_size();
-        let mut stages: Vec<(String, Box<dyn Module + Send + Sync>)> = Vec::new();
+        let mut stages: Vec<(String, Box<EncoderStage>)> = Vec::new();
         stages.push(("conv1".into(), Box::new(CausalConv3d::new(cin, dims[0], 3, 3, 1, vb.pp("conv1"))?)));
         let down = vb.pp("downsamples");
         let levels = cfg.dim_mult.len();
@@ -190,16 +228,25 @@ impl Encoder {
         self.stages.forward(x, trace)
     }
 
+    /// Runs all stages on frames that follow those `cache` carries the tails of (spec §8).
+    pub(crate) fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        let mut x = x.clone();
+        for (_, stage) in &self.stages.stages {
+            x = stage.forward_cached(&x, cache)?;
+        }
+        Ok(x)
+    }
+
     /// The stages in order with their golden names (`conv1`, `downsamples.3`, `middle.1`, `head`).
     pub fn stages(&self) -> impl Iterator<Item = (&str, &dyn Module)> {
-        self.stages.iter()
+        self.stages.stages.iter().map(|(n, s)| (n.as_str(), s.as_ref() as &dyn Module))
     }
 }
 
 /// `Decoder3d`: conv1 → middle → upsamples → head; `[B, T', z, h, w]` → `[B, 1 + s_t(T'−1), Cout,
 /// h·s', w·s']` (Cout = 3, or 12 before unpatchify).
 pub struct Decoder {
-    stages: Stages,
+    stages: Stages<DecoderStage>,
 }
 
 impl Decoder {
@@ -207,10 +254,10 @@ impl Decoder {
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let dims = cfg.decoder_dims();
         let cout_px = 3 * cfg.patch_size() * cfg.patch_size();
-        let mut stages: Vec<(String, Box<dyn Module + Send + Sync>)> = Vec::new();
+        let mut stages: Vec<(String, Box<DecoderStage>)> = Vec::new();
         stages.push(("conv1".into(), Box::new(CausalConv3d::new(cfg.z_dim, dims[0], 3, 3, 1, vb.pp("conv1"))?)));
         for (k, m) in middle(dims[0], vb.pp("middle"))?.into_iter().enumerate() {
-            stages.push((format!("middle.{k}"), m));
+            stages.push((format!("middle.{k}"), m as Box<DecoderStage>));
         }
         let up = vb.pp("upsamples");
         let levels = cfg.dim_mult.len();
@@ -267,6 +314,6 @@ impl Decoder {
 
     /// The stages in order with their golden names (`conv1`, `middle.0`, `upsamples.3`, `head`).
     pub fn stages(&self) -> impl Iterator<Item = (&str, &dyn Module)> {
-        self.stages.iter()
+        self.stages.stages.iter().map(|(n, s)| (n.as_str(), s.as_ref() as &dyn Module))
     }
 }

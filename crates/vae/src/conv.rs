@@ -10,6 +10,8 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use wamachine_core::nn::video;
 
+use crate::resume::{FeatCache, Resumable};
+
 /// A weight made tap-/row-major by a permutation. Real weights are contiguous and get copied
 /// once here; a strided placeholder (the zero-cost tensors of `MetaBackend`) stays a view, since
 /// copying it would allocate the full tensor. Both give the same values.
@@ -59,7 +61,7 @@ impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, c, h, w) = x.dims4()?;
         let frames = x.reshape((n, 1, c, h, w))?;
-        if let Some(y) = video::causal_conv(&frames, &self.taps, &self.bias, None, self.padding, self.stride)? {
+        if let Some(y) = video::causal_conv(&frames, &self.taps, &self.bias, None, (self.padding, self.stride), 0)? {
             return y.squeeze(1);
         }
         conv2d(x, &self.weight, self.padding, self.stride)?.broadcast_add(&self.bias)
@@ -98,17 +100,27 @@ impl CausalConv3d {
 impl CausalConv3d {
     /// `conv(x) + residual` (the residual block's last conv and its shortcut), fused on CUDA.
     pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, Some(residual), self.padding, 1)? {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, Some(residual), (self.padding, 1), 0)? {
             return Ok(y);
         }
         self.forward(x)? + residual
+    }
+
+    /// The output frames `first..T` of `forward(x)`: on CUDA the frames before `first` are
+    /// not computed.
+    fn forward_from(&self, x: &Tensor, first: usize) -> Result<Tensor> {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, (self.padding, 1), first)? {
+            return Ok(y);
+        }
+        let y = self.forward(x)?;
+        y.narrow(1, first, y.dim(1)? - first)
     }
 }
 
 impl Module for CausalConv3d {
     /// `x` [B, T, Cin, H, W] → [B, T, Cout, H', W'].
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, self.padding, 1)? {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, (self.padding, 1), 0)? {
             return Ok(y);
         }
         let (b, t, cin, h, w) = x.dims5()?;
@@ -127,6 +139,13 @@ impl Module for CausalConv3d {
             out = (out + tap.pad_with_zeros(1, shift, 0)?)?;
         }
         Ok(out)
+    }
+}
+
+impl Resumable for CausalConv3d {
+    /// A kernel with `kt > 1` taps: the last `kt − 1` input frames carry over (spec §8).
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        cache.step(x, self.taps.dim(0)? - 1, |x, first| self.forward_from(x, first))
     }
 }
 
@@ -171,6 +190,17 @@ impl Module for TimeDownConv {
         let weight = self.weight.reshape((1, c, 3 * c))?.broadcast_as((b * k, c, 3 * c))?;
         let out = weight.matmul(&windows)?.broadcast_add(&self.bias)?.reshape((b, k, c, h, w))?;
         Tensor::cat(&[y.narrow(1, 0, 1)?.reshape((b, 1, c, h, w))?, out], 1)
+    }
+}
+
+impl Resumable for TimeDownConv {
+    /// The last input frame carries over: after it (an even-indexed frame `y_{2k}`), the next
+    /// frames pair up as `(y_{2k}, y_{2k+1}, y_{2k+2})`, … (spec §8).
+    fn forward_cached(&self, y: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        cache.step(y, 1, |y, first| {
+            let out = self.forward(y)?;
+            out.narrow(1, first, out.dim(1)? - first)
+        })
     }
 }
 

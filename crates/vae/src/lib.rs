@@ -5,7 +5,9 @@
 //! - [`Config`]: [`Config::wan21`], [`Config::wan22`], [`Config::from_golden_json`].
 //! - [`WanVae`]: [`WanVae::load`] / [`WanVae::new`], [`WanVae::encode`] (video → normalised
 //!   posterior mean), [`WanVae::decode`] (normalised latent → video in [−1, 1]),
-//!   [`WanVae::normalize`] / [`WanVae::denormalize`], and the traced variants.
+//!   [`WanVae::normalize`] / [`WanVae::denormalize`], and the traced variants;
+//!   [`WanVae::encode_prefix`] / [`WanVae::encode_resume`]: an encode that continues from the
+//!   causal state ([`EncodeState`]) after its first frames, exactly (spec §8).
 //! - [`verify()`]: the golden rows of `tests/golden/vae21` and `tests/golden/vae22`.
 //!
 //! Temporal processing: all frames run at once with the frame-0 rules of spec §4, which equal
@@ -23,6 +25,7 @@ mod conv;
 mod norm;
 mod rearrange;
 mod resample;
+mod resume;
 mod trace;
 mod vae;
 mod verify;
@@ -34,6 +37,7 @@ pub use conv::{CausalConv3d, Conv2d, TimeDownConv};
 pub use norm::RmsNorm;
 pub use rearrange::{patchify, unpatchify, AvgDown3d, DupUp3d};
 pub use resample::Resample;
+pub use resume::EncodeState;
 pub use trace::Trace;
 pub use vae::{to_frames, to_official, LoadError, WanVae};
 pub use verify::{load_golden, verify};

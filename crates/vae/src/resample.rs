@@ -4,6 +4,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::conv::{CausalConv3d, Conv2d, TimeDownConv};
+use crate::resume::{FeatCache, Resumable};
 
 /// Spatial ×2 up or ↓2 down per frame, optionally with a temporal ×2 (`…3d` modes).
 #[derive(Clone, Debug)]
@@ -49,7 +50,7 @@ impl Module for Resample {
                 })
             }
             Self::Down { conv, time_conv } => {
-                let y = per_frame(x, |f| conv.forward(&f.pad_with_zeros(2, 0, 1)?.pad_with_zeros(3, 0, 1)?))?;
+                let y = down_spatial(conv, x)?;
                 match time_conv {
                     Some(tc) => tc.forward(&y),
                     None => Ok(y),
@@ -57,6 +58,30 @@ impl Module for Resample {
             }
         }
     }
+}
+
+impl Resumable for Resample {
+    /// The down modes: the spatial conv is per frame, the time_conv carries its last input
+    /// frame. The up modes belong to the decoder, which does not resume.
+    fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        match self {
+            Self::Down { conv, time_conv } => {
+                let y = down_spatial(conv, x)?;
+                match time_conv {
+                    Some(tc) => tc.forward_cached(&y, cache),
+                    None => Ok(y),
+                }
+            }
+            Self::Up { .. } => {
+                candle_core::bail!("resumable forward: an upsample belongs to the decoder, which does not resume")
+            }
+        }
+    }
+}
+
+/// ZeroPad (0, 1, 0, 1) and the 3×3 stride-2 conv on every frame.
+fn down_spatial(conv: &Conv2d, x: &Tensor) -> Result<Tensor> {
+    per_frame(x, |f| conv.forward(&f.pad_with_zeros(2, 0, 1)?.pad_with_zeros(3, 0, 1)?))
 }
 
 /// Runs a 4-D op on every frame of `x` [B, T, C, H, W] at once (time folded into the batch).

@@ -12,6 +12,7 @@ use crate::coder::{Decoder, Encoder};
 use crate::config::{Config, ConfigError, Version, ENCODE_CHUNK};
 use crate::conv::CausalConv3d;
 use crate::rearrange::{patchify, unpatchify};
+use crate::resume::{EncodeState, FeatCache};
 use crate::trace::Trace;
 
 /// Why a VAE could not be loaded.
@@ -137,21 +138,95 @@ impl WanVae {
 
     /// [`encode`](Self::encode), recording every stage into `trace`.
     pub fn encode_traced(&self, video: &Tensor, trace: &mut Trace) -> Result<Tensor> {
+        self.check_video("encode", video)?;
+        let x = self.encoder_input(video, trace)?;
+        let features = self.encoder.forward(&x, trace)?;
+        self.latent(&features, trace)
+    }
+
+    /// The latents of `video` `[B, 3, 1 + 4k, H, W]`, equal to [`encode`](Self::encode), and
+    /// the causal state after its frames, from which [`encode_resume`](Self::encode_resume)
+    /// encodes the frames that follow (spec §8). For a video whose first frames are the same
+    /// at every call: Cosmos Policy's blank frame and blank proprio slot. (Fast-WAM and Motus
+    /// encode one current frame per observation: they have no constant prefix to keep.)
+    pub fn encode_prefix(&self, video: &Tensor) -> Result<(Tensor, EncodeState)> {
+        self.check_video("encode_prefix", video)?;
+        let (b, _, t, h, w) = video.dims5()?;
+        let mut cache = FeatCache::first();
+        let latent = self.encode_cached(video, &mut cache)?;
+        let state =
+            EncodeState { cfg: self.cfg.clone(), dtype: self.dtype, tails: cache.finish()?, frames: t, bhw: (b, h, w) };
+        Ok((latent, state))
+    }
+
+    /// The latents of `rest` `[B, 3, 4j, H, W]` (j ≥ 1), the frames after those `state` was
+    /// left by, and the state after them: `encode_resume(encode_prefix(p).1, r).0` equals the
+    /// last `4j/s_t` latent frames of `encode(p ++ r)` (spec §8). `rest` must have the
+    /// prefix's batch, height and width, and `state` must come from this config and dtype.
+    pub fn encode_resume(&self, state: &EncodeState, rest: &Tensor) -> Result<(Tensor, EncodeState)> {
+        let (b, c, t, h, w) = rest.dims5()?;
+        let (pb, ph, pw) = state.bhw;
+        if c != 3 || t == 0 || !t.is_multiple_of(ENCODE_CHUNK) || (b, h, w) != (pb, ph, pw) {
+            candle_core::bail!(
+                "encode_resume: expected the frames after the prefix, [{pb}, 3, {ENCODE_CHUNK}j, {ph}, {pw}] with j ≥ 1, got {:?}",
+                rest.dims()
+            )
+        }
+        if state.cfg != self.cfg || state.dtype != self.dtype {
+            candle_core::bail!(
+                "encode_resume: the state comes from another VAE ({:?}, {:?}; this one {:?}, {:?})",
+                state.cfg.version,
+                state.dtype,
+                self.cfg.version,
+                self.dtype
+            )
+        }
+        let mut cache = FeatCache::after(&state.tails);
+        let latent = self.encode_cached(rest, &mut cache)?;
+        let next = EncodeState {
+            cfg: self.cfg.clone(),
+            dtype: self.dtype,
+            tails: cache.finish()?,
+            frames: state.frames + t,
+            bhw: state.bhw,
+        };
+        Ok((latent, next))
+    }
+
+    /// `video` must be `[B, 3, 1 + 4k, H, W]` with `H`, `W` multiples of the spatial stride.
+    fn check_video(&self, call: &str, video: &Tensor) -> Result<()> {
         let (_, c, t, h, w) = video.dims5()?;
         let s = self.cfg.spatial_stride();
         if c != 3 || t % ENCODE_CHUNK != 1 || !h.is_multiple_of(s) || !w.is_multiple_of(s) {
             candle_core::bail!(
-                "encode: expected a video [B, 3, 1 + {ENCODE_CHUNK}k, H, W] with H, W multiples of {s}, got {:?}",
+                "{call}: expected a video [B, 3, 1 + {ENCODE_CHUNK}k, H, W] with H, W multiples of {s}, got {:?}",
                 video.dims()
             )
         }
-        let mut x = to_frames(&video.to_dtype(self.dtype)?)?;
+        Ok(())
+    }
+
+    /// The encoder's frame-major input: the video in the weights' dtype, patchified (Wan2.2).
+    fn encoder_input(&self, video: &Tensor, trace: &mut Trace) -> Result<Tensor> {
+        let x = to_frames(&video.to_dtype(self.dtype)?)?;
         if self.cfg.version == Version::Wan22 {
-            x = patchify(&x, self.cfg.patch_size())?;
+            let x = patchify(&x, self.cfg.patch_size())?;
             trace.record_frames("enc.patchify", &x)?;
+            return Ok(x);
         }
-        let features = self.encoder.forward(&x, trace)?;
-        let moments = to_official(&self.conv1.forward(&features)?)?;
+        Ok(x)
+    }
+
+    /// The encoder through `cache` (spec §8), then the latent.
+    fn encode_cached(&self, video: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
+        let x = self.encoder_input(video, &mut Trace::off())?;
+        let features = self.encoder.forward_cached(&x, cache)?;
+        self.latent(&features, &mut Trace::off())
+    }
+
+    /// Encoder features → moments → the normalised posterior mean `[B, z, T', h, w]`.
+    fn latent(&self, features: &Tensor, trace: &mut Trace) -> Result<Tensor> {
+        let moments = to_official(&self.conv1.forward(features)?)?;
         trace.record("enc.moments", &moments);
         // spec §3.3: the first half of the moments is the posterior mean
         let z = self.cfg.z_dim;

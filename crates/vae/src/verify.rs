@@ -3,6 +3,9 @@
 //! Per case (`f1.` one frame, `fm.` nine frames):
 //! - the whole `encode` from `x` and the whole `decode` from `dec.z` are trajectory rows
 //!   (`enc.mu`, `enc.logvar`, `z`, `dec.out`, `dec.out_clamped`);
+//! - `{case}.z.resumed` (cases of 9 or more frames): the encode of frames `0..5` resumed over
+//!   the rest ([`WanVae::encode_prefix`] / [`WanVae::encode_resume`]), against the golden
+//!   `{case}.z`, a trajectory row;
 //! - every recorded stage (`enc.patchify`, `enc.conv1`, `enc.downsamples.*`, `enc.middle.*`,
 //!   `enc.head`, `enc.moments`, `dec.z_denorm`, `dec.conv2`, `dec.conv1`, `dec.middle.*`,
 //!   `dec.upsamples.*`, `dec.head`) is a single-call row: the stage run once on the golden
@@ -29,6 +32,7 @@ pub fn verify(golden: &Golden, report: &mut Report) -> Result<(), VerifyError> {
         golden.names().into_iter().filter_map(|n| n.strip_suffix(".x")).map(str::to_string).collect();
     for case in &cases {
         check_encode(golden, report, &vae, case)?;
+        check_resumed(golden, report, &vae, case)?;
         check_decode(golden, report, &vae, case)?;
     }
     Ok(())
@@ -84,6 +88,23 @@ fn check_encode(golden: &Golden, report: &mut Report, vae: &WanVae, case: &str) 
     let features = check_stages(golden, report, &format!("{case}.enc"), input, vae.encoder().stages())?;
     let moments = to_official(&vae.conv1().forward(&features)?)?;
     report.check(golden, &format!("{case}.enc.moments"), &moments, Kind::SingleCall)?;
+    Ok(())
+}
+
+/// Pixel frames of the resumed encode's prefix: frame 0 and the first chunk (Cosmos Policy's
+/// blank frame and proprio slot).
+const RESUME_PREFIX: usize = 5;
+
+fn check_resumed(golden: &Golden, report: &mut Report, vae: &WanVae, case: &str) -> Result<(), VerifyError> {
+    let x = golden.tensor(&format!("{case}.x"))?;
+    let t = x.dim(2)?;
+    if t <= RESUME_PREFIX {
+        return Ok(());
+    }
+    let (head, state) = vae.encode_prefix(&x.narrow(2, 0, RESUME_PREFIX)?)?;
+    let (rest, _) = vae.encode_resume(&state, &x.narrow(2, RESUME_PREFIX, t - RESUME_PREFIX)?)?;
+    let z = Tensor::cat(&[head, rest], 2)?;
+    report.check_as(golden, &format!("{case}.z.resumed"), &format!("{case}.z"), &z, Kind::Trajectory)?;
     Ok(())
 }
 

@@ -160,3 +160,67 @@ fn half_precision_tracks_f32() {
         assert!(e < 1e-2 && y < 1e-2);
     }
 }
+
+/// `encode_prefix` of the first frames, then `encode_resume` over the rest (once or twice),
+/// gives the latents of the whole encode: the prefix's and the resumed ones.
+#[test]
+fn resumed_encode_equals_the_whole_encode() {
+    for (cfg, h, w) in configs() {
+        let vae = model(&cfg, DType::F32);
+        let st = cfg.temporal_stride();
+        let latents = |frames: usize| 1 + (frames - 1) / st;
+        for b in [1, 2] {
+            let x = video(b, 13, h, w, 9);
+            let whole = vae.encode(&x).unwrap();
+            for prefix in [1, 5] {
+                let (z0, state) = vae.encode_prefix(&x.i((.., .., 0..prefix)).unwrap()).unwrap();
+                assert_eq!(state.frames(), prefix);
+                let (z1, state) = vae.encode_resume(&state, &x.i((.., .., prefix..9)).unwrap()).unwrap();
+                let (z2, state) = vae.encode_resume(&state, &x.i((.., .., 9..13)).unwrap()).unwrap();
+                assert_eq!(state.frames(), 13);
+                let (n0, n1) = (latents(prefix), latents(9));
+                let e0 = rel(&z0, &whole.i((.., .., 0..n0)).unwrap());
+                let e1 = rel(&z1, &whole.i((.., .., n0..n1)).unwrap());
+                let e2 = rel(&z2, &whole.i((.., .., n1..)).unwrap());
+                // the 9-frame encode is the first 9 frames' latents of the 13-frame one
+                let e9 =
+                    rel(&Tensor::cat(&[&z0, &z1], 2).unwrap(), &vae.encode(&x.i((.., .., 0..9)).unwrap()).unwrap());
+                println!(
+                    "{:?} B {b} prefix {prefix}: rel prefix {e0:.2e}, 1st resume {e1:.2e}, 2nd {e2:.2e}, 0..9 {e9:.2e}",
+                    cfg.version
+                );
+                assert!(e0.max(e1).max(e2).max(e9) <= 1e-6, "{:?} B {b} prefix {prefix}", cfg.version);
+            }
+        }
+    }
+}
+
+#[test]
+fn resume_refuses_bad_inputs() {
+    let [(cfg21, h, w), (cfg22, h22, w22)] = configs();
+    let vae = model(&cfg21, DType::F32);
+    let s = cfg21.spatial_stride();
+    let err = |r: candle_core::Result<(Tensor, wamachine_vae::EncodeState)>| r.err().unwrap().to_string();
+    let e = err(vae.encode_prefix(&video(1, 4, h, w, 1)));
+    assert!(e.contains("encode_prefix") && e.contains("1 + 4k"), "{e}");
+    let (_, state) = vae.encode_prefix(&video(1, 5, h, w, 1)).unwrap();
+    for (rest, what) in [
+        (video(1, 3, h, w, 2), "3 frames"),
+        (video(1, 5, h, w, 2), "5 frames"),
+        (video(2, 4, h, w, 2), "another batch"),
+        (video(1, 4, h + s, w, 2), "another height"),
+        (video(1, 4, h, w + s, 2), "another width"),
+    ] {
+        let e = err(vae.encode_resume(&state, &rest));
+        assert!(e.contains(&format!("[1, 3, 4j, {h}, {w}] with j ≥ 1")), "{what}: {e}");
+    }
+    let e = err(vae.encode_resume(&state, &video(1, 0, h, w, 2)));
+    assert!(e.contains("j ≥ 1"), "no frames: {e}");
+    // a state of another model or dtype
+    let (_, other) = model(&cfg22, DType::F32).encode_prefix(&video(1, 5, h22, w22, 3)).unwrap();
+    let e = err(vae.encode_resume(&other, &video(1, 4, h22, w22, 2)));
+    assert!(e.contains("another VAE"), "{e}");
+    let (_, half) = model(&cfg21, DType::F16).encode_prefix(&video(1, 5, h, w, 3)).unwrap();
+    let e = err(vae.encode_resume(&half, &video(1, 4, h, w, 2)));
+    assert!(e.contains("another VAE") && e.contains("F16"), "{e}");
+}

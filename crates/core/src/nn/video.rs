@@ -8,28 +8,30 @@ use candle_core::{Result, Tensor};
 #[cfg(feature = "cuda")]
 use super::fused::{applies, kernel_dtype, Kernel};
 
-/// Causal conv3d with the spatial conv per tap, bias and an optional residual:
-/// `y[b, t] = bias + Σ_τ conv2d(x[b, t − (kt − 1 − τ)], W[τ]) (+ residual[b, t])`, frames before
-/// 0 being zero. `x` [B, T, Cin, H, W], `taps` [kt, Cout, Cin, kh, kw] (tap-major), `bias`
-/// [Cout], `residual` [B, T, Cout, H', W']; symmetric spatial `padding`, spatial `stride`.
-/// A per-frame conv2d is the case `kt = 1`.
+/// Causal conv3d with the spatial conv per tap, bias and an optional residual, for the output
+/// frames `t = first..T`: `y[b, t] = bias + Σ_τ conv2d(x[b, t − (kt − 1 − τ)], W[τ])
+/// (+ residual[b, t − first])`, frames before 0 being zero. `x` [B, T, Cin, H, W], `taps`
+/// [kt, Cout, Cin, kh, kw] (tap-major), `bias` [Cout], `residual` [B, T − first, Cout, H', W'];
+/// symmetric spatial `padding`, spatial `stride`. A per-frame conv2d is the case `kt = 1`;
+/// `first > 0` continues a sequence whose last frames lead `x` (the resumable encode).
 ///
-/// On CUDA each tap that sees a real frame is one cuDNN conv2d over the frames `0..T − s`
-/// (`s = kt − 1 − τ`) written into the output frames `s..T`, the first with β = 0 and the rest
-/// accumulated with β = 1; bias and residual follow in one pass. No padding frames, no copies.
+/// On CUDA each tap is one cuDNN conv2d over the frames it reads, `t − s` for `t` from
+/// `max(first, s)` (`s = kt − 1 − τ`), written into those output frames: the tap `s = 0` first
+/// with β = 0, the rest accumulated with β = 1; bias and residual follow in one pass. No padding
+/// frames, no copies.
 pub fn causal_conv(
     x: &Tensor,
     taps: &Tensor,
     bias: &Tensor,
     residual: Option<&Tensor>,
-    padding: usize,
-    stride: usize,
+    (padding, stride): (usize, usize),
+    first: usize,
 ) -> Result<Option<Tensor>> {
     #[cfg(feature = "cuda")]
     if applies(Kernel::Conv, x) && kernel_dtype(x.dtype()) {
-        return causal_conv_cuda(x, taps, bias, residual, padding, stride).map(Some);
+        return causal_conv_cuda(x, taps, bias, residual, (padding, stride), first).map(Some);
     }
-    let _ = (x, taps, bias, residual, padding, stride);
+    let _ = (x, taps, bias, residual, padding, stride, first);
     Ok(None)
 }
 
@@ -59,14 +61,14 @@ fn causal_conv_cuda(
     taps: &Tensor,
     bias: &Tensor,
     residual: Option<&Tensor>,
-    padding: usize,
-    stride: usize,
+    geometry: (usize, usize),
+    first: usize,
 ) -> Result<Tensor> {
     use candle_core::DType;
     use half::bf16;
     match x.dtype() {
-        DType::F32 => causal_conv_t::<f32>(x, taps, bias, residual, padding, stride),
-        DType::BF16 => causal_conv_t::<bf16>(x, taps, bias, residual, padding, stride),
+        DType::F32 => causal_conv_t::<f32>(x, taps, bias, residual, geometry, first),
+        DType::BF16 => causal_conv_t::<bf16>(x, taps, bias, residual, geometry, first),
         d => candle_core::bail!("causal conv: unsupported dtype {d:?}"),
     }
 }
@@ -77,8 +79,8 @@ fn causal_conv_t<T>(
     taps: &Tensor,
     bias: &Tensor,
     residual: Option<&Tensor>,
-    padding: usize,
-    stride: usize,
+    (padding, stride): (usize, usize),
+    first: usize,
 ) -> Result<Tensor>
 where
     T: candle_core::cuda_backend::CudaDType
@@ -94,6 +96,10 @@ where
     if tcin != cin {
         bail!("causal conv: input has {cin} channels, the weight takes {tcin}")
     }
+    if first >= t {
+        bail!("causal conv: output from frame {first} of a {t}-frame input")
+    }
+    let frames = t - first;
     let dtype = x.dtype();
     let x = x.contiguous()?;
     let taps = taps.to_dtype(dtype)?.contiguous()?;
@@ -105,8 +111,8 @@ where
     let (ho, wo) = shape(1).out_hw()?;
     let residual = match residual {
         Some(r) => {
-            if r.dims() != [b, t, cout, ho, wo] {
-                bail!("causal conv: residual {:?}, the output is {:?}", r.dims(), [b, t, cout, ho, wo])
+            if r.dims() != [b, frames, cout, ho, wo] {
+                bail!("causal conv: residual {:?}, the output is {:?}", r.dims(), [b, frames, cout, ho, wo])
             }
             Some(r.to_dtype(dtype)?.contiguous()?)
         }
@@ -117,7 +123,7 @@ where
         _ => bail!("causal conv: not a CUDA tensor"),
     };
     let (in_frame, out_frame, tap) = (cin * h * w, cout * ho * wo, cout * cin * kh * kw);
-    let mut y = unsafe { dev.alloc::<T>(b * t * out_frame)? };
+    let mut y = unsafe { dev.alloc::<T>(b * frames * out_frame)? };
     {
         let (xs, xl) = x.storage_and_layout();
         let (ws, wl) = taps.storage_and_layout();
@@ -128,15 +134,16 @@ where
             // shift s = kt − 1 − τ: tap τ reads frame t − s; shift 0 first (it covers every frame)
             for s in 0..kt.min(t) {
                 let tau = kt - 1 - s;
-                let n = t - s;
-                let xv = xs.slice(x0 + bi * t * in_frame..x0 + (bi * t + n) * in_frame);
+                let t0 = first.max(s);
+                let n = t - t0;
+                let xv = xs.slice(x0 + (bi * t + t0 - s) * in_frame..x0 + (bi * t + t - s) * in_frame);
                 let wv = ws.slice(w0 + tau * tap..w0 + (tau + 1) * tap);
-                let mut yv = y.slice_mut((bi * t + s) * out_frame..(bi * t + t) * out_frame);
+                let mut yv = y.slice_mut((bi * frames + t0 - first) * out_frame..(bi + 1) * frames * out_frame);
                 conv2d(&dev, &shape(n), &xv, &wv, &mut yv, s > 0)?;
             }
         }
     }
     super::cuda_kernels::channel_bias_add(&dev, &mut y, &bias, residual.as_ref(), cout, ho * wo)?;
     let storage = Storage::Cuda(CudaStorage::wrap_cuda_slice(y, dev));
-    Ok(Tensor::from_storage(storage, (b, t, cout, ho, wo), BackpropOp::none(), false))
+    Ok(Tensor::from_storage(storage, (b, frames, cout, ho, wo), BackpropOp::none(), false))
 }
