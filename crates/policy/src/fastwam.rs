@@ -22,7 +22,8 @@
 //! **Text**: `"A video recorded from a robot's point of view executing the following
 //! instruction: {task}"` → umT5 (128 tokens), once per instruction.
 //!
-//! **ψ (OR prediction)**: the final video latent VAE-decoded (1 + 4(F − 1) frames); decoded
+//! **ψ (OR prediction)**: the final video latent VAE-decoded (1 + 4(F − 1) frames; only the
+//! latents up to the chosen frame's are decoded, the decoder being causal); decoded
 //! frame i is control step `4·i` after the observation, the next observation comes after
 //! `replan_steps` executed actions (10 of 32): the frame nearest `replan_steps / 4` (step 10
 //! lies halfway between frames 2 and 3 — ties go to the **later** frame, the first one at or
@@ -108,6 +109,12 @@ pub fn check_geometry(
 pub fn predicted_frame(replan_steps: usize, ratio: usize, frames: usize) -> usize {
     // round half up of replan_steps / ratio in integers
     ((2 * replan_steps + ratio) / (2 * ratio)).min(frames.saturating_sub(1))
+}
+
+/// Latent frames a causal decode needs for pixel frame `i` when each latent after the first
+/// decodes to `stride` frames: latent 0 gives frame 0, latent j ≥ 1 frames `stride·(j−1)+1 ..= stride·j`.
+pub fn latents_for_frame(i: usize, stride: usize) -> usize {
+    1 + i.div_ceil(stride)
 }
 
 /// The VAE and the preprocessing of the pixel road.
@@ -431,8 +438,11 @@ impl WamModel for FastWamAdapter {
     ) -> ModelResult<Option<Observation>> {
         let Some(encoder) = &self.encoder else { return Ok(None) };
         let video = samples.first().ok_or("no video sample")?.tracks[0].to_dtype(DType::F32)?;
-        let decoded = encoder.vae.decode(&video)?;
-        let i = predicted_frame(encoder.replan_steps, encoder.video_ratio, decoded.dim(2)?);
+        let stride = encoder.vae.config().temporal_stride();
+        let latents = video.dim(2)?;
+        let i = predicted_frame(encoder.replan_steps, encoder.video_ratio, 1 + stride * latents.saturating_sub(1));
+        // the decoder is causal: frame i needs only the latents up to the one it comes from
+        let decoded = encoder.vae.decode(&video.narrow(2, 0, latents_for_frame(i, stride))?)?;
         let frame = decoded.narrow(2, i, 1)?.squeeze(2)?.squeeze(0)?;
         let w = encoder.preprocess.size.1;
         Ok(Some(
@@ -510,6 +520,15 @@ mod tests {
         // small (2 of 8 actions): 0.5 → frame 1; never past the last frame
         assert_eq!(predicted_frame(2, 4, 9), 1);
         assert_eq!(predicted_frame(100, 4, 9), 8);
+    }
+
+    #[test]
+    fn latents_a_frame_needs() {
+        // frame 0 from latent 0; frames 1..=4 from latent 1; frame 5 from latent 2
+        let needed: Vec<usize> = (0..=8).map(|i| latents_for_frame(i, 4)).collect();
+        assert_eq!(needed, [1, 2, 2, 2, 2, 3, 3, 3, 3]);
+        // LIBERO's ψ frame 3 of 9: two of the three latents
+        assert_eq!(latents_for_frame(predicted_frame(10, 4, 9), 4), 2);
     }
 
     #[test]
