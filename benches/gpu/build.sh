@@ -6,6 +6,16 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 . "${GPU_SHARED:-/work/shared/gpu}/env.sh"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target-cuda}"
+# cuDNN for linking (the VAE convolutions): libcudnn.so.9 of NVIDIA's pinned wheel, the version
+# the GPU machine's PyTorch ships (run.sh puts that copy on LD_LIBRARY_PATH at run time)
+CUDNN="${CUDNN:-$HOME/.cache/cuda-build/cudnn-9.19.1}"
+if [ ! -f "$CUDNN/lib/libcudnn.so" ]; then
+  mkdir -p "$CUDNN/lib" && d=$(mktemp -d)
+  pip download -q --no-deps "nvidia-cudnn-cu13==9.19.1.2" -d "$d"
+  python3 -c "import zipfile, glob, sys; z = zipfile.ZipFile(glob.glob(sys.argv[1] + '/*.whl')[0]); open(sys.argv[2], 'wb').write(z.read('nvidia/cudnn/lib/libcudnn.so.9'))" "$d" "$CUDNN/lib/libcudnn.so.9"
+  ln -sf libcudnn.so.9 "$CUDNN/lib/libcudnn.so" && rm -rf "$d"
+fi
+export LIBRARY_PATH="$CUDNN/lib:$LIBRARY_PATH"
 nice cargo build --release --features cuda --bin wamachine --bench gpu_profile
 # the sim crate's own `cuda` feature: candle's CUDA backend only (training needs backward, which
 # the shared crates' fused kernels do not have)

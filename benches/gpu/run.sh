@@ -32,6 +32,12 @@
 #                  every chunk at the task's control rate (20 Hz: Cosmos 16 actions = 800 ms,
 #                  Fast-WAM 10 = 500 ms, Motus 16 = 800 ms) for 30 requests: O2A p50/p95 per
 #                  mode and how often the prefix finished before the next observation
+#   vae            gpu_profile vae: the VAE guard (cuDNN convolutions, channel norms vs the f32 CPU
+#                  and the golden rows; needs tests/golden/vae21, vae22) and encode/decode times at
+#                  the models' shapes, fused paths on and off
+#   vae_base       gpu_profile o2a with .gpu/gpu_profile-base (an earlier build): its VAE times
+#   vae_official   the official Wan VAE code (benches/gpu/vae_official.py with .gpu/official/, random
+#                  init, autocast bf16) at the same shapes, in PyTorch on this card
 #   profile        gpu_profile profile (op profile, same-card baseline)
 # Every bench runs with the driver-call interposer preloaded (host<->device copy counts; a run
 # that fails with it is repeated without). A section is skipped when its estimate no longer
@@ -48,6 +54,11 @@ BIN=/tmp/gpu-bin; PRE="$BIN/libcopycount.so"
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.sm,clocks.max.sm,temperature.gpu,power.draw,power.limit --format=csv | tee "$RES/card.txt"
 echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none) (+ uncommitted working tree); date: $(date -u +%FT%TZ)" | tee -a "$RES/card.txt"
 cat .gpu/BUILD_INFO 2>/dev/null | tee -a "$RES/card.txt"
+# cuDNN (libcudnn.so.9, the VAE convolutions): CUDNN_LIB, else the copy inside PyTorch's venv
+TORCH_PY=/opt/torch/.venv/bin/python
+CUDNN_LIB="${CUDNN_LIB:-$(ls -d /opt/torch/.venv/lib/python3*/site-packages/nvidia/cudnn/lib 2>/dev/null | head -1)}"
+[ -n "$CUDNN_LIB" ] && export LD_LIBRARY_PATH="$CUDNN_LIB${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+echo "cuDNN: ${CUDNN_LIB:-not found}" | tee -a "$RES/card.txt"
 declare -A FORCE=( [cosmos]="--set or.force=rate:0.838 --set rr.force=rate:0.816"
                    [fastwam]="--set or.force=rate:0.835 --set rr.force=rate:0.792"
                    [motus]="--set or.force=rate:0.543 --set rr.force=rate:0.493" )
@@ -63,7 +74,8 @@ declare -A EST=( [kernels]=45 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [base_cosmos]=20 [base_fastwam]=30 [base_motus]=35
                  [basestate_cosmos]=30 [basestate_fastwam]=40 [basestate_motus]=45
                  [ab_cosmos]=60 [ab_fastwam]=70 [ab_motus]=90
-                 [serve_cosmos]=150 [serve_fastwam]=150 [serve_motus]=170 )
+                 [serve_cosmos]=150 [serve_fastwam]=150 [serve_motus]=170
+                 [vae]=120 [vae_base]=90 [vae_official]=120 )
 declare -A EXEC_MS=( [cosmos]=800 [fastwam]=500 [motus]=800 )
 serve() { # model, mode, extra serve args...: a server on port 8600 and the simulated robot against it
   local m=$1 mode=$2; shift 2
@@ -113,6 +125,9 @@ for s in $sections; do
     gemm) timeout 90 "$BIN/gpu_profile" gemm --json "$RES/gemm.json" > "$RES/gemm.txt" 2>&1; rc=$?; cat "$RES/gemm.txt" ;;
     guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;
     o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
+    vae) timeout 280 "$BIN/gpu_profile" vae --reps 7 --json "$RES/vae.json" > "$RES/vae.txt" 2>&1; rc=$?; cat "$RES/vae.txt" ;;
+    vae_base) timeout 200 "$BIN/gpu_profile-base" o2a --reps 5 --json "$RES/vae_base.json" > "$RES/vae_base.txt" 2>&1; rc=$?; cat "$RES/vae_base.txt" ;;
+    vae_official) timeout 280 "$TORCH_PY" benches/gpu/vae_official.py --json "$RES/vae_official.json" > "$RES/vae_official.txt" 2>&1; rc=$?; cat "$RES/vae_official.txt" ;;
     profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;
     bench_*) m=${s#bench_}; bench "$s" --model "$m" --mode ablation --replans 50 ${FORCE[$m]}; rc=$? ;;
     stateful_*) m=${s#stateful_}; bench "$s" --model "$m" --mode stateful --replans 50 ${FORCE[$m]}; rc=$? ;;
