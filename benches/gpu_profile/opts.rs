@@ -13,8 +13,8 @@ use crate::guard::{guard_cosmos, guard_fastwam, guard_motus};
 use crate::kernels::kernels;
 use crate::models::{profile_cosmos, profile_fastwam, profile_motus, summary_line};
 use crate::o2a::o2a;
-use crate::vae;
 use crate::timing::GIB;
+use crate::vae;
 
 pub struct Opts {
     kernels: bool,

@@ -34,10 +34,12 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
         println!("\n== VAE guard {id}: GPU vs f32 CPU (golden small config)");
         let g = Golden::open(format!("{dir}/{id}")).with_context(|| format!("golden {dir}/{id}"))?;
         let cfg = Config::from_golden_json(g.config()).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let load = |dtype, device: &Device| load_golden(g.dir(), &cfg, dtype, device).map_err(|e| anyhow::anyhow!("{e}"));
+        let load =
+            |dtype, device: &Device| load_golden(g.dir(), &cfg, dtype, device).map_err(|e| anyhow::anyhow!("{e}"));
         let cpu = load(DType::F32, &Device::Cpu)?;
         let runs = [("bf16", DType::BF16, true), ("f32", DType::F32, true), ("f32 unfused", DType::F32, false)];
-        let cases: Vec<String> = g.names().into_iter().filter_map(|n| n.strip_suffix(".x")).map(str::to_string).collect();
+        let cases: Vec<String> =
+            g.names().into_iter().filter_map(|n| n.strip_suffix(".x")).map(str::to_string).collect();
         for case in &cases {
             let x = g.tensor(&format!("{case}.x"))?;
             let z = g.tensor(&format!("{case}.dec.z"))?;
@@ -163,6 +165,9 @@ fn resumed_encode(dev: &Device, vae: &WanVae, reps: usize) -> Result<Value> {
         row[label] = json!({ "gpu_ms": median, "gpu_ms_min": min(&all), "gpu_ms_all": all,
                              "peak_pool_bytes": cuda::memory(dev)?.peak_used_bytes });
     }
-    println!("  {:<30} fused {:8.2} ms   candle composition {:8.2} ms", name, row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]);
+    println!(
+        "  {:<30} fused {:8.2} ms   candle composition {:8.2} ms",
+        name, row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]
+    );
     Ok(row)
 }

@@ -307,7 +307,8 @@ fn channel_rms_norm_t<T: CudaDType + DeviceRepr>(
     let (c32, p64, positions, silu32) = (c as u32, p as u64, (n * p) as u64, silu as u32);
     let mut b = f.builder();
     b.arg(&xv).arg(&sv).arg(&mut out).arg(&c32).arg(&p64).arg(&positions).arg(&silu32);
-    let cfg = LaunchConfig { grid_dim: ((n * p).div_ceil(256) as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
+    let cfg =
+        LaunchConfig { grid_dim: ((n * p).div_ceil(256) as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
     unsafe { b.launch(cfg) }.w()?;
     Ok(wrap(out, &dev, x.shape().clone()))
 }

@@ -43,7 +43,14 @@ impl ConvShape {
     pub fn out_hw(&self) -> Result<(usize, usize)> {
         let (h, w) = (self.h + 2 * self.padding, self.w + 2 * self.padding);
         if h < self.kh || w < self.kw || self.stride == 0 {
-            bail!("conv2d: {}×{} input (padding {}) is smaller than the {}×{} kernel", self.h, self.w, self.padding, self.kh, self.kw)
+            bail!(
+                "conv2d: {}×{} input (padding {}) is smaller than the {}×{} kernel",
+                self.h,
+                self.w,
+                self.padding,
+                self.kh,
+                self.kw
+            )
         }
         Ok(((h - self.kh) / self.stride + 1, (w - self.kw) / self.stride + 1))
     }
@@ -60,7 +67,8 @@ impl ConvShape {
 fn dims(v: &[usize]) -> Result<[i32; 4]> {
     let mut out = [0i32; 4];
     for (o, &d) in out.iter_mut().zip(v) {
-        *o = i32::try_from(d).map_err(|_| candle_core::Error::Msg(format!("cuDNN conv2d: dimension {d} exceeds i32")))?;
+        *o = i32::try_from(d)
+            .map_err(|_| candle_core::Error::Msg(format!("cuDNN conv2d: dimension {d} exceeds i32")))?;
     }
     Ok(out)
 }
