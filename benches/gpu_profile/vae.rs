@@ -50,7 +50,7 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
                 let mu = vae.encode(&x.to_device(dev)?.to_dtype(dtype)?)?;
                 let video = vae.decode(&z.to_device(dev)?.to_dtype(dtype)?)?;
                 set_vae_kernels(true);
-                for (row, gpu, cpu) in [("encode mu", &mu, &mu_ref), ("decode", &video, &out_ref)] {
+                for (row, gpu, cpu) in [("encode z", &mu, &mu_ref), ("decode", &video, &out_ref)] {
                     let (e, m) = rel_err(gpu, cpu)?;
                     let key = format!("{id} {case} {row} {label}");
                     println!("  {key:<40} rel {e:.3e}  max|d|/max|ref| {m:.3e}");
@@ -71,7 +71,8 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
                     out.insert(format!("{key}.rel"), e);
                 }
                 if label == "f32" {
-                    for (row, gpu) in [("enc.mu", &mu), ("dec.out", &video)] {
+                    // `encode` gives the normalised latent `z`, `decode` the clamped video
+                    for (row, gpu) in [("z", &mu), ("dec.out_clamped", &video)] {
                         let (e, m) = rel_err(gpu, g.tensor(&format!("{case}.{row}"))?)?;
                         let key = format!("{id} {case} {row} f32 vs golden");
                         println!("  {key:<40} rel {e:.3e}  max|d|/max|ref| {m:.3e}");
