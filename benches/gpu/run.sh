@@ -35,6 +35,8 @@
 #   vae            gpu_profile vae: the VAE guard (cuDNN convolutions, channel norms vs the f32 CPU
 #                  and the golden rows; needs tests/golden/vae21, vae22) and encode/decode times at
 #                  the models' shapes, fused paths on and off
+#   kprof_vae      CUPTI kernel trace of gpu_profile vae_timing, fused paths only (3 reps per row):
+#                  per-kernel GPU time of the VAEs (kprof.py)
 #   vae_base       gpu_profile o2a with .gpu/gpu_profile-base (an earlier build): its VAE times
 #   vae_official   the official Wan VAE code (benches/gpu/vae_official.py with .gpu/official/, random
 #                  init, autocast bf16) at the same shapes, in PyTorch on this card
@@ -75,7 +77,7 @@ declare -A EST=( [kernels]=45 [gemm]=25 [guard]=40 [o2a]=60 [profile]=60
                  [basestate_cosmos]=30 [basestate_fastwam]=40 [basestate_motus]=45
                  [ab_cosmos]=60 [ab_fastwam]=70 [ab_motus]=90
                  [serve_cosmos]=150 [serve_fastwam]=150 [serve_motus]=170
-                 [vae]=120 [vae_base]=90 [vae_official]=120 )
+                 [vae]=120 [vae_base]=90 [vae_official]=120 [kprof_vae]=90 )
 declare -A EXEC_MS=( [cosmos]=800 [fastwam]=500 [motus]=800 )
 serve() { # model, mode, extra serve args...: a server on port 8600 and the simulated robot against it
   local m=$1 mode=$2; shift 2
@@ -125,7 +127,10 @@ for s in $sections; do
     gemm) timeout 90 "$BIN/gpu_profile" gemm --json "$RES/gemm.json" > "$RES/gemm.txt" 2>&1; rc=$?; cat "$RES/gemm.txt" ;;
     guard) timeout 150 "$BIN/gpu_profile" guard --json "$RES/guard.json" > "$RES/guard.txt" 2>&1; rc=$?; cat "$RES/guard.txt" ;;
     o2a) timeout 200 "$BIN/gpu_profile" o2a --reps 5 --json "$RES/o2a.json" > "$RES/o2a.txt" 2>&1; rc=$?; cat "$RES/o2a.txt" ;;
-    vae) timeout 280 "$BIN/gpu_profile" vae --reps 7 --json "$RES/vae.json" > "$RES/vae.txt" 2>&1; rc=$?; cat "$RES/vae.txt" ;;
+    vae) timeout 280 "$BIN/gpu_profile" vae --reps 7 --baseline-reps 3 --json "$RES/vae.json" > "$RES/vae.txt" 2>&1; rc=$?; cat "$RES/vae.txt" ;;
+    kprof_vae) CUDA_INJECTION64_PATH="$BIN/libkernelprof.so" KPROF_OUT="$RES/$s.csv" timeout 200 "$BIN/gpu_profile" vae_timing \
+        --reps 3 --baseline-reps 0 --json "$RES/$s.json" > "$RES/$s-run.txt" 2>&1; rc=$?; tail -12 "$RES/$s-run.txt"
+      python3 .gpu/kprof.py "$RES/$s.csv" > "$RES/$s.txt" 2>&1; head -60 "$RES/$s.txt"; gzip -f "$RES/$s.csv" ;;
     vae_base) timeout 200 "$BIN/gpu_profile-base" o2a --reps 5 --json "$RES/vae_base.json" > "$RES/vae_base.txt" 2>&1; rc=$?; cat "$RES/vae_base.txt" ;;
     vae_official) timeout 280 "$TORCH_PY" benches/gpu/vae_official.py --json "$RES/vae_official.json" > "$RES/vae_official.txt" 2>&1; rc=$?; cat "$RES/vae_official.txt" ;;
     profile) timeout 200 "$BIN/gpu_profile" profile --reps 5 --baseline-reps 1 --json "$RES/profile.json" > "$RES/profile.txt" 2>&1; rc=$?; tail -30 "$RES/profile.txt" ;;

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo build --release --features cuda --bench gpu_profile     # then pack and run on the GPU:
-//! gpu_profile [kernels] [profile] [guard] [o2a] [gemm] [vae] [--models cosmos,fastwam,motus] [--reps N]
+//! gpu_profile [kernels] [profile] [guard] [o2a] [gemm] [vae] [vae_timing] [--models cosmos,fastwam,motus] [--reps N]
 //!             [--baseline-reps N] [--golden DIR] [--json FILE]
 //! ```
 //! - `kernels`: every fused kernel against its CPU reference (the candle-op composition in f32
@@ -26,7 +26,8 @@
 //!
 //! - `vae`: the VAEs' fused GPU paths (cuDNN convolutions, channel norms): bf16 and f32 on the
 //!   GPU against f32 on the CPU and the golden rows on the small golden configs, then encode /
-//!   decode GPU times at the models' full shapes with the fused paths on and off.
+//!   decode GPU times at the models' full shapes with the fused paths on (`--reps`) and off
+//!   (`--baseline-reps`, 0 = not run); `vae_timing`: the times alone.
 //!
 //! Without the `cuda` feature this bench only prints how to build it.
 //!

@@ -22,7 +22,8 @@ pub struct Opts {
     guard: bool,
     o2a: bool,
     gemm: bool,
-    vae: bool,
+    vae_guard: bool,
+    vae_timing: bool,
     pub models: Vec<String>,
     pub reps: usize,
     pub baseline_reps: usize,
@@ -37,7 +38,8 @@ fn parse_args() -> Result<Opts> {
         guard: false,
         o2a: false,
         gemm: false,
-        vae: false,
+        vae_guard: false,
+        vae_timing: false,
         models: vec!["cosmos".into(), "fastwam".into(), "motus".into()],
         reps: 7,
         baseline_reps: 2,
@@ -54,7 +56,8 @@ fn parse_args() -> Result<Opts> {
             "guard" => (o.guard, any) = (true, true),
             "o2a" => (o.o2a, any) = (true, true),
             "gemm" => (o.gemm, any) = (true, true),
-            "vae" => (o.vae, any) = (true, true),
+            "vae" => (o.vae_guard, o.vae_timing, any) = (true, true, true),
+            "vae_timing" => (o.vae_timing, any) = (true, true),
             "all" => (o.kernels, o.profile, o.guard, any) = (true, true, true, true),
             "--models" => o.models = val()?.split(',').map(str::to_string).collect(),
             "--reps" => o.reps = val()?.parse()?,
@@ -140,20 +143,23 @@ pub fn main() -> Result<()> {
         let section = PerModel { key: "o2a", failed: "O2A", prefix: "o2a ", ok_line: compact_line };
         per_model(&opts, &mut report, &mut summary, section, |m| o2a(&dev, m, &opts))?;
     }
-    if opts.vae {
-        let sections: [(&str, &dyn Fn() -> Result<Value>); 2] =
-            [("vae_guard", &|| vae::guard(&dev, &opts.golden)), ("vae_timing", &|| vae::timing(&dev, opts.reps))];
-        for (key, run) in sections {
-            match run() {
-                Ok(v) => report[key] = v,
-                Err(e) => {
-                    println!("{key} FAILED: {e:#}");
-                    summary.push(format!("{key}: FAILED {e:#}"));
-                    report[format!("{key}_error")] = json!(format!("{e:#}"));
-                }
-            }
-            save(&opts, &report)?;
+    let vae_sections: [(bool, &str, &VaeSection); 2] = [
+        (opts.vae_guard, "vae_guard", &|| vae::guard(&dev, &opts.golden)),
+        (opts.vae_timing, "vae_timing", &|| vae::timing(&dev, opts.reps, opts.baseline_reps)),
+    ];
+    for (on, key, run) in vae_sections {
+        if !on {
+            continue;
         }
+        match run() {
+            Ok(v) => report[key] = v,
+            Err(e) => {
+                println!("{key} FAILED: {e:#}");
+                summary.push(format!("{key}: FAILED {e:#}"));
+                report[format!("{key}_error")] = json!(format!("{e:#}"));
+            }
+        }
+        save(&opts, &report)?;
     }
     println!("\n==== summary ({name})");
     for s in &summary {
@@ -161,6 +167,9 @@ pub fn main() -> Result<()> {
     }
     Ok(())
 }
+
+/// One part of the `vae` section: its report value.
+type VaeSection<'a> = dyn Fn() -> Result<Value> + 'a;
 
 /// A section that runs once per model of `--models`.
 struct PerModel {

@@ -85,6 +85,16 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
     Ok(serde_json::to_value(out)?)
 }
 
+/// The timed runs of a row: (label, fused paths on, repetitions); the candle composition only
+/// when it has repetitions.
+fn runs(reps: usize, baseline_reps: usize) -> Vec<(&'static str, bool, usize)> {
+    let mut v = vec![("fused", true, reps)];
+    if baseline_reps > 0 {
+        v.push(("unfused", false, baseline_reps));
+    }
+    v
+}
+
 /// One timed VAE call of the official baseline's table.
 struct Case {
     name: &'static str,
@@ -104,9 +114,9 @@ const CASES: [Case; 8] = [
     Case { name: "wan22 decode 3 latents 24x20", version: "wan22", encode: false, shape: (1, 48, 3, 24, 20) },
 ];
 
-/// GPU ms (CUDA events; median and min of `reps` after 2 warm-ups) of every [`CASES`] row with
-/// the fused paths on and off, and the peak pool memory of the fused run.
-pub fn timing(dev: &Device, reps: usize) -> Result<Value> {
+/// GPU ms (CUDA events; median and min after 2 warm-ups) of every [`CASES`] row with the fused
+/// paths on (`reps`) and off (`baseline_reps`; 0 skips them), and each run's peak pool memory.
+pub fn timing(dev: &Device, reps: usize, baseline_reps: usize) -> Result<Value> {
     println!("\n== VAE encode / decode at full size, bf16, seeded random weights: fused vs candle composition");
     let mut rows = Vec::new();
     for version in ["wan21", "wan22"] {
@@ -125,7 +135,7 @@ pub fn timing(dev: &Device, reps: usize) -> Result<Value> {
                 Ok(())
             };
             let mut row = json!({ "name": case.name, "shape": case.shape });
-            for (label, on) in [("fused", true), ("unfused", false)] {
+            for (label, on, reps) in runs(reps, baseline_reps) {
                 set_vae_kernels(on);
                 cuda::reset_peak_memory(dev)?;
                 let r = gpu_ms(dev, 2, reps, || call(&input));
@@ -141,7 +151,7 @@ pub fn timing(dev: &Device, reps: usize) -> Result<Value> {
             rows.push(row);
         }
         if version == "wan21" {
-            rows.push(resumed_encode(dev, &vae, reps)?);
+            rows.push(resumed_encode(dev, &vae, reps, baseline_reps)?);
         }
     }
     Ok(Value::Array(rows))
@@ -150,14 +160,14 @@ pub fn timing(dev: &Device, reps: usize) -> Result<Value> {
 /// Cosmos's conditioning encode with the cached prefix: the causal state after the 5 constant
 /// frames (blank frame, blank proprio slot) computed once, then each call encodes the 8 camera
 /// frames (4 × wrist, 4 × primary) — the stateful encoder of the policy.
-fn resumed_encode(dev: &Device, vae: &WanVae, reps: usize) -> Result<Value> {
+fn resumed_encode(dev: &Device, vae: &WanVae, reps: usize, baseline_reps: usize) -> Result<Value> {
     let mut rng = SeededNoise::new(12);
     let video = rng.standard_normal((1, 3, 13, 224, 224), dev)?.to_dtype(DType::BF16)?.clamp(-1f32, 1f32)?;
     let (prefix, rest) = (video.narrow(2, 0, 5)?.zeros_like()?, video.narrow(2, 5, 8)?);
     let (_, state) = vae.encode_prefix(&prefix)?;
     let name = "wan21 encode 8f after a cached 5f prefix";
     let mut row = json!({ "name": name, "shape": [1, 3, 8, 224, 224] });
-    for (label, on) in [("fused", true), ("unfused", false)] {
+    for (label, on, reps) in runs(reps, baseline_reps) {
         set_vae_kernels(on);
         cuda::reset_peak_memory(dev)?;
         let r = gpu_ms(dev, 2, reps, || Ok(vae.encode_resume(&state, &rest).map(|_| ())?));
