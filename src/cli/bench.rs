@@ -223,6 +223,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
             report::branch_layers_line(run),
             report::branch_ms_line(run)
         );
+        println!("  {:<8} road per replan: {}", run.mode.key(), report::road_line(run));
         if let Some(line) = report::cost_weighted_line(run, native.as_ref()) {
             println!("  {:<8} {line}", run.mode.key());
         }

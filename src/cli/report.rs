@@ -209,6 +209,21 @@ pub fn branch_ms_line(run: &ModeRun) -> String {
     format!("steps {}; prepare {}", list(&d.branch_step_ms_per_replan), list(&d.branch_prepare_ms_per_replan))
 }
 
+/// The observation → action road of a mode, per replan: `encode 61.2, DiT 33.1, readout 0.4 ms;
+/// beside the actions: ψ 120.5, encode 60.8, DiT 12.0 ms`.
+pub fn road_line(run: &ModeRun) -> String {
+    let r = run.details().road;
+    format!(
+        "encode {}, DiT {}, readout {} ms; beside the actions: ψ {}, encode {}, DiT {} ms",
+        ms(r.encode_ms),
+        ms(r.dit_ms),
+        ms(r.readout_ms),
+        ms(r.anticipatory_forecast_ms),
+        ms(r.anticipatory_encode_ms),
+        ms(r.anticipatory_dit_ms)
+    )
+}
+
 /// The details of the native mode, if it ran.
 pub fn native_details(runs: &[ModeRun]) -> Option<ModeDetails> {
     runs.iter().find(|r| r.mode == Mode::Native).map(ModeRun::details)
@@ -250,7 +265,8 @@ pub fn paths_line(run: &ModeRun) -> String {
 /// `{"model","device","card","modes":{key: facts}}`: the GPU facts of each mode (peak memory,
 /// driver calls; `gpu[i]` belongs to `runs[i]`), beside the CONVENTIONS bench JSON.
 ///
-/// Each mode also gets its layer evaluations and DiT ms per replan by branch and, for a mode
+/// Each mode also gets its layer evaluations and DiT ms per replan by branch, its road
+/// (`road_ms_per_replan`, [`wamachine_stateful::Road`]) and, for a mode
 /// other than native when native ran, the cost-weighted check (`gpu_vs_cost_weighted_layers` =
 /// measured / expected − 1, see [`cost_weighted`]).
 pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Value>]) -> Value {
@@ -266,6 +282,7 @@ pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Va
                 m.insert("branch_step_layer_evals_per_replan".into(), json!(d.branch_step_layer_evals_per_replan));
                 m.insert("branch_step_ms_per_replan".into(), json!(d.branch_step_ms_per_replan));
                 m.insert("branch_prepare_ms_per_replan".into(), json!(d.branch_prepare_ms_per_replan));
+                m.insert("road_ms_per_replan".into(), json!(d.road));
                 if let Some(c) = cost_weighted(r, native.as_ref()) {
                     m.insert("gpu_vs_cost_weighted_layers".into(), json!(c.excess));
                     m.insert("cost_weighted_expected_ms_per_replan".into(), json!(c.expected_ms_per_replan));
@@ -387,6 +404,10 @@ mod tests {
         let (n, s) = (&j["modes"]["native"], &j["modes"]["stateful"]);
         assert_eq!(n["branch_step_ms_per_replan"], json!([90.0, 30.0]));
         assert_eq!(n["branch_prepare_ms_per_replan"], json!([0.0, 9.0]));
+        assert!(
+            n["road_ms_per_replan"]["encode_ms"].is_number()
+                && n["road_ms_per_replan"]["anticipatory_dit_ms"].is_number()
+        );
         assert_eq!(n["branch_step_layer_evals_per_replan"], json!([300.0, 300.0]));
         assert_eq!(n["branch_layer_evals_per_replan"], json!([300.0, 330.0]));
         assert!(n.get("gpu_vs_cost_weighted_layers").is_none(), "native is the reference");

@@ -84,7 +84,7 @@ pub use machine::{
     RrDecision, TraceEvent, TraceKind, Verdict,
 };
 pub use metrics::{
-    BranchCounters, CostWeighted, DitClock, EpisodeReport, ModeDetails, ModeReport, ReplanPath, ReplanRecord,
+    BranchCounters, CostWeighted, DitClock, EpisodeReport, ModeDetails, ModeReport, ReplanPath, ReplanRecord, Road,
     SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{

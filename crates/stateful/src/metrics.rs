@@ -456,6 +456,43 @@ pub struct ModeDetails {
     pub branch_prepare_ms_per_replan: Vec<f64>,
     pub prefixes_started: usize,
     pub prefixes_used: usize,
+    /// The observation → action road per replan (means; host ms with the device synchronized
+    /// after each stage, DiT ms from the DiT clock).
+    #[serde(default)]
+    pub road: Road,
+}
+
+/// Means per replan of each stage of the road a mode ran: in front of the actions, and beside
+/// them (the anticipatory prefix of the next replan).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Road {
+    /// `condition` of the real observation (VAE encode, VLM, condition tensors).
+    pub encode_ms: f64,
+    /// DiT time of the foreground replan.
+    pub dit_ms: f64,
+    /// Reading the actions (and ψ's sample readout) from the final samples.
+    pub readout_ms: f64,
+    /// ψ of the prefix: the predicted observation (its VAE decode).
+    pub anticipatory_forecast_ms: f64,
+    /// `condition` of the predicted observation.
+    pub anticipatory_encode_ms: f64,
+    /// DiT time of the anticipatory prefix.
+    pub anticipatory_dit_ms: f64,
+}
+
+impl Road {
+    fn aggregate(records: &[&ReplanRecord]) -> Self {
+        let n = records.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&ReplanRecord) -> f64| records.iter().map(|r| f(r)).sum::<f64>() / n;
+        Self {
+            encode_ms: mean(&|r| r.encode_ms),
+            dit_ms: mean(&|r| r.gpu_ms_foreground),
+            readout_ms: mean(&|r| r.readout_ms),
+            anticipatory_forecast_ms: mean(&|r| r.anticipatory_forecast_ms),
+            anticipatory_encode_ms: mean(&|r| r.anticipatory_encode_ms),
+            anticipatory_dit_ms: mean(&|r| r.gpu_ms_anticipatory),
+        }
+    }
 }
 
 impl ModeDetails {
@@ -494,6 +531,7 @@ impl ModeDetails {
         }
         d.prefixes_started = records.iter().filter(|r| r.prefix_started).count();
         d.prefixes_used = records.iter().filter(|r| r.prefix_used).count();
+        d.road = Road::aggregate(&records);
         d
     }
 }
@@ -818,6 +856,28 @@ mod tests {
         old.gpu_ms_prepare_by_branch.clear();
         let d = ModeDetails::aggregate(&[episode_of(vec![old])]);
         assert_eq!((d.branch_step_ms_per_replan, d.branch_prepare_ms_per_replan), (vec![0.0, 0.0], vec![0.0, 0.0]));
+    }
+
+    #[test]
+    fn road_means_each_stage_over_the_replans() {
+        let mut a = record(0, 30.0, (false, false), (0, 0, 0, 0));
+        (a.gpu_ms_foreground, a.encode_ms, a.readout_ms) = (30.0, 12.0, 1.0);
+        let mut b = record(1, 50.0, (true, true), (0, 0, 0, 0));
+        (b.gpu_ms_foreground, b.gpu_ms_anticipatory, b.encode_ms, b.readout_ms) = (20.0, 30.0, 8.0, 3.0);
+        (b.anticipatory_forecast_ms, b.anticipatory_encode_ms) = (40.0, 6.0);
+        let road = ModeDetails::aggregate(&[episode_of(vec![a, b])]).road;
+        assert_eq!(
+            road,
+            Road {
+                encode_ms: 10.0,
+                dit_ms: 25.0,
+                readout_ms: 2.0,
+                anticipatory_forecast_ms: 20.0,
+                anticipatory_encode_ms: 3.0,
+                anticipatory_dit_ms: 15.0,
+            }
+        );
+        assert_eq!(ModeDetails::aggregate(&[]).road, Road::default());
     }
 
     /// Numbers of a Fast-WAM cost-weighted check on the GPU: video layer 0.282 ms,
