@@ -13,16 +13,9 @@
 #include <cuda_bf16.h>
 #include <stdint.h>
 
-namespace {
+#include "convert.cuh"
 
-__device__ __forceinline__ float to_f(float v) { return v; }
-__device__ __forceinline__ float to_f(__nv_bfloat16 v) { return __bfloat162float(v); }
-template <typename T>
-__device__ __forceinline__ T from_f(float v);
-template <>
-__device__ __forceinline__ float from_f<float>(float v) { return v; }
-template <>
-__device__ __forceinline__ __nv_bfloat16 from_f<__nv_bfloat16>(float v) { return __float2bfloat16_rn(v); }
+namespace {
 
 __device__ __forceinline__ float act_f(float x, uint32_t act) {
   switch (act) {
