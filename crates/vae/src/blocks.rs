@@ -30,15 +30,20 @@ impl ResidualBlock {
             shortcut: if cin != cout { Some(CausalConv3d::new(cin, cout, 1, 1, 0, vb.pp("shortcut"))?) } else { None },
         })
     }
+
+    /// The 1×1×1 shortcut conv when the width changes, else `x`.
+    fn shortcut(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.shortcut {
+            Some(conv) => conv.forward(x),
+            None => Ok(x.clone()),
+        }
+    }
 }
 
 impl Module for ResidualBlock {
     /// `x` [B, T, Cin, H, W] → [B, T, Cout, H, W].
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = match &self.shortcut {
-            Some(conv) => conv.forward(x)?,
-            None => x.clone(),
-        };
+        let h = self.shortcut(x)?;
         let y = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
         self.conv2.forward_add(&self.norm2.forward_silu(&y)?, &h)
     }
@@ -47,10 +52,7 @@ impl Module for ResidualBlock {
 impl Resumable for ResidualBlock {
     /// The two k3 convs carry their tails (the 1×1×1 shortcut reads one frame).
     fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
-        let h = match &self.shortcut {
-            Some(conv) => conv.forward(x)?,
-            None => x.clone(),
-        };
+        let h = self.shortcut(x)?;
         let y = self.conv1.forward_cached(&self.norm1.forward_silu(x)?, cache)?;
         self.conv2.forward_cached(&self.norm2.forward_silu(&y)?, cache)? + h
     }

@@ -95,34 +95,30 @@ impl CausalConv3d {
         let bias = vb.get(cout, "bias")?.reshape((cout, 1, 1))?;
         Ok(Self { taps, bias, padding })
     }
-}
 
-impl CausalConv3d {
     /// `conv(x) + residual` (the residual block's last conv and its shortcut), fused on CUDA.
     pub fn forward_add(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, Some(residual), (self.padding, 1), 0)? {
-            return Ok(y);
-        }
-        self.forward(x)? + residual
+        self.conv(x, 0, Some(residual))
     }
 
-    /// The output frames `first..T` of `forward(x)`: on CUDA the frames before `first` are
-    /// not computed.
-    fn forward_from(&self, x: &Tensor, first: usize) -> Result<Tensor> {
-        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, (self.padding, 1), first)? {
+    /// The output frames `first..T` of `forward(x)` (`+ residual`): on CUDA one fused call that
+    /// does not compute the frames before `first`, on the CPU [`Self::composed`].
+    fn conv(&self, x: &Tensor, first: usize, residual: Option<&Tensor>) -> Result<Tensor> {
+        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, residual, (self.padding, 1), first)? {
             return Ok(y);
         }
-        let y = self.forward(x)?;
-        y.narrow(1, first, y.dim(1)? - first)
+        let mut y = self.composed(x)?;
+        if first > 0 {
+            y = y.narrow(1, first, y.dim(1)? - first)?;
+        }
+        match residual {
+            Some(r) => y + r,
+            None => Ok(y),
+        }
     }
-}
 
-impl Module for CausalConv3d {
-    /// `x` [B, T, Cin, H, W] → [B, T, Cout, H', W'].
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(y) = video::causal_conv(x, &self.taps, &self.bias, None, (self.padding, 1), 0)? {
-            return Ok(y);
-        }
+    /// The candle composition of the type docs: `x` [B, T, Cin, H, W] → [B, T, Cout, H', W'].
+    fn composed(&self, x: &Tensor) -> Result<Tensor> {
         let (b, t, cin, h, w) = x.dims5()?;
         let (kt, cout, _, kh, kw) = self.taps.dims5()?;
         let first = kt.saturating_sub(t);
@@ -142,10 +138,17 @@ impl Module for CausalConv3d {
     }
 }
 
+impl Module for CausalConv3d {
+    /// `x` [B, T, Cin, H, W] → [B, T, Cout, H', W'].
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv(x, 0, None)
+    }
+}
+
 impl Resumable for CausalConv3d {
     /// A kernel with `kt > 1` taps: the last `kt − 1` input frames carry over (spec §8).
     fn forward_cached(&self, x: &Tensor, cache: &mut FeatCache) -> Result<Tensor> {
-        cache.step(x, self.taps.dim(0)? - 1, |x, first| self.forward_from(x, first))
+        cache.step(x, self.taps.dim(0)? - 1, |x, first| self.conv(x, first, None))
     }
 }
 

@@ -29,7 +29,12 @@ pub fn causal_conv(
 ) -> Result<Option<Tensor>> {
     #[cfg(feature = "cuda")]
     if applies(Kernel::Conv, x) && kernel_dtype(x.dtype()) {
-        return causal_conv_cuda(x, taps, bias, residual, (padding, stride), first).map(Some);
+        let geometry = (padding, stride);
+        return match x.dtype() {
+            candle_core::DType::BF16 => causal_conv_t::<half::bf16>(x, taps, bias, residual, geometry, first),
+            _ => causal_conv_t::<f32>(x, taps, bias, residual, geometry, first),
+        }
+        .map(Some);
     }
     let _ = (x, taps, bias, residual, padding, stride, first);
     Ok(None)
@@ -53,24 +58,6 @@ pub fn channel_rms_norm(x: &Tensor, scale: &Tensor, silu: bool) -> Result<Option
     }
     let _ = (x, scale, silu);
     Ok(None)
-}
-
-#[cfg(feature = "cuda")]
-fn causal_conv_cuda(
-    x: &Tensor,
-    taps: &Tensor,
-    bias: &Tensor,
-    residual: Option<&Tensor>,
-    geometry: (usize, usize),
-    first: usize,
-) -> Result<Tensor> {
-    use candle_core::DType;
-    use half::bf16;
-    match x.dtype() {
-        DType::F32 => causal_conv_t::<f32>(x, taps, bias, residual, geometry, first),
-        DType::BF16 => causal_conv_t::<bf16>(x, taps, bias, residual, geometry, first),
-        d => candle_core::bail!("causal conv: unsupported dtype {d:?}"),
-    }
 }
 
 #[cfg(feature = "cuda")]
