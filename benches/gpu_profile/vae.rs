@@ -85,14 +85,33 @@ pub fn guard(dev: &Device, dir: &str) -> Result<Value> {
     Ok(serde_json::to_value(out)?)
 }
 
-/// The timed runs of a row: (label, fused paths on, repetitions); the candle composition only
-/// when it has repetitions.
-fn runs(reps: usize, baseline_reps: usize) -> Vec<(&'static str, bool, usize)> {
-    let mut v = vec![("fused", true, reps)];
-    if baseline_reps > 0 {
-        v.push(("unfused", false, baseline_reps));
+/// One table row: `f` timed (2 warm-ups) with the fused paths on for `reps` and off for
+/// `baseline_reps` (0: not run), each with its median, min, all times and peak pool memory.
+fn timed_row(
+    dev: &Device,
+    name: &str,
+    shape: Value,
+    (reps, baseline_reps): (usize, usize),
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<Value> {
+    let mut row = json!({ "name": name, "shape": shape });
+    for (label, on, reps) in [("fused", true, reps), ("unfused", false, baseline_reps)] {
+        if reps == 0 {
+            continue;
+        }
+        set_vae_kernels(on);
+        cuda::reset_peak_memory(dev)?;
+        let r = gpu_ms(dev, 2, reps, &mut f);
+        set_vae_kernels(true);
+        let (median, all) = r?;
+        row[label] = json!({ "gpu_ms": median, "gpu_ms_min": min(&all), "gpu_ms_all": all,
+                             "peak_pool_bytes": cuda::memory(dev)?.peak_used_bytes });
     }
-    v
+    println!(
+        "  {name:<30} fused {:8.2} ms   candle composition {:8.2} ms",
+        row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]
+    );
+    Ok(row)
 }
 
 /// One timed VAE call of the official baseline's table.
@@ -134,20 +153,7 @@ pub fn timing(dev: &Device, reps: usize, baseline_reps: usize) -> Result<Value> 
                 }
                 Ok(())
             };
-            let mut row = json!({ "name": case.name, "shape": case.shape });
-            for (label, on, reps) in runs(reps, baseline_reps) {
-                set_vae_kernels(on);
-                cuda::reset_peak_memory(dev)?;
-                let r = gpu_ms(dev, 2, reps, || call(&input));
-                set_vae_kernels(true);
-                let (median, all) = r?;
-                row[label] = json!({ "gpu_ms": median, "gpu_ms_min": min(&all), "gpu_ms_all": all,
-                                     "peak_pool_bytes": cuda::memory(dev)?.peak_used_bytes });
-            }
-            println!(
-                "  {:<30} fused {:8.2} ms   candle composition {:8.2} ms",
-                case.name, row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]
-            );
+            let row = timed_row(dev, case.name, json!(case.shape), (reps, baseline_reps), || call(&input))?;
             rows.push(row);
         }
         if version == "wan21" {
@@ -165,20 +171,11 @@ fn resumed_encode(dev: &Device, vae: &WanVae, reps: usize, baseline_reps: usize)
     let video = rng.standard_normal((1, 3, 13, 224, 224), dev)?.to_dtype(DType::BF16)?.clamp(-1f32, 1f32)?;
     let (prefix, rest) = (video.narrow(2, 0, 5)?.zeros_like()?, video.narrow(2, 5, 8)?);
     let (_, state) = vae.encode_prefix(&prefix)?;
-    let name = "wan21 encode 8f after a cached 5f prefix";
-    let mut row = json!({ "name": name, "shape": [1, 3, 8, 224, 224] });
-    for (label, on, reps) in runs(reps, baseline_reps) {
-        set_vae_kernels(on);
-        cuda::reset_peak_memory(dev)?;
-        let r = gpu_ms(dev, 2, reps, || Ok(vae.encode_resume(&state, &rest).map(|_| ())?));
-        set_vae_kernels(true);
-        let (median, all) = r?;
-        row[label] = json!({ "gpu_ms": median, "gpu_ms_min": min(&all), "gpu_ms_all": all,
-                             "peak_pool_bytes": cuda::memory(dev)?.peak_used_bytes });
-    }
-    println!(
-        "  {:<30} fused {:8.2} ms   candle composition {:8.2} ms",
-        name, row["fused"]["gpu_ms"], row["unfused"]["gpu_ms"]
-    );
-    Ok(row)
+    timed_row(
+        dev,
+        "wan21 encode 8f after a cached 5f prefix",
+        json!([1, 3, 8, 224, 224]),
+        (reps, baseline_reps),
+        || Ok(vae.encode_resume(&state, &rest).map(|_| ())?),
+    )
 }
