@@ -1,35 +1,72 @@
 #!/usr/bin/env bash
-# GPU machine: one stage of the tiny model (`TrainConfig::shipped_stage(STAGE)`) in one
-# `run` call (ship the binaries with `carry: [".gpu", ".gpu-train"]`):
-#   STAGE=4 RECIPE_STEPS=2000 TRAIN_BUDGET=560 bash .gpu/train.sh
-#   1. a 60-step smoke run of the stage's recipe measures the seconds per step on this card;
-#   2. the stage runs from models/tiny with the recipe's steps, or fewer (a multiple of 500) when
-#      they do not fit the budget — the step count actually run is printed and lands in
-#      train.json; max_seconds stops it (and the report says so) if the estimate was wrong.
-# Output: $OUT/stageK/{weights.safetensors,config.json,train.json} and $OUT/train-log.txt. Stage 4
-# of the shipped model was made this way (an H100, 2026-12-13, 0.147 s per step at batch 128).
+# GPU machine: training runs of `train-tiny`, side by side on one card, in one `run` call (ship
+# the binaries with `carry: [".gpu", ".gpu-train"]`):
+#   TRAIN_BUDGET=560 bash .gpu/train.sh RUNS.tsv
+# RUNS.tsv: one run per line, tab-separated: name, `--tiny` JSON, `--train` JSON (without
+# `steps`), extra train-tiny arguments (e.g. `--stage 4 --init models/tiny`, or `-`); `#` lines
+# are comments. The runs share the card (a small model's step is host/launch-bound, so two or
+# three runs side by side cost each little):
+#   1. a 40-step smoke run of every recipe, all at once, measures each one's seconds per step
+#      with the others beside it;
+#   2. every run then takes the steps that fit what is left of the budget (a multiple of 100,
+#      at most the recipe's own `max_steps` field if the TSV's JSON has one — a field of this
+#      script, removed before the JSON reaches train-tiny); the step count actually run lands in
+#      its train.json, and max_seconds stops it (the report says so) if the estimate was wrong.
+# TRAIN_TINY / TRAIN_DEVICE point it at another binary / device (a dry run on the CPU).
+# Output: $OUT/train-log.txt and $OUT/models.tar.part-* holding NAME/{weights.safetensors,config.json,
+# train.json}, NAME.log and NAME-smoke.log of every run.
+# Stage 4 of the shipped model was made by this script's one-run predecessor (an H100,
+# 2026-12-13, 0.147 s per step at batch 128).
 set -uo pipefail
 OUT="${OUT:-/tmp/wam-out}"; mkdir -p "$OUT"
 exec > >(tee -a "$OUT/train-log.txt") 2>&1
 cd "$(dirname "$0")/.."
-T0=$(date +%s); BUDGET="${TRAIN_BUDGET:-560}"; STAGE="${STAGE:-4}"; RECIPE_STEPS="${RECIPE_STEPS:-2000}"
+T0=$(date +%s); BUDGET="${TRAIN_BUDGET:-560}"; RUNS="${1:?usage: train.sh RUNS.tsv}"
 bash .gpu/unpack.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
 echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none); date: $(date -u +%FT%TZ)"
-B=/tmp/gpu-bin/train-tiny
-"$B" --stage "$STAGE" --init models/tiny --out /tmp/smoke --device cuda \
-  --train '{"steps":60,"log_every":20,"episodes":3000,"warmup":10}' || { echo "smoke run failed"; exit 1; }
-per_step=$(python3 -c "import json; c=json.load(open('/tmp/smoke/train.json'))[-1]['curve']; print((c[-1]['seconds']-c[-2]['seconds'])/(c[-1]['step']-c[-2]['step']))")
+B="${TRAIN_TINY:-/tmp/gpu-bin/train-tiny}"; DEVICE="${TRAIN_DEVICE:-cuda}"
+# merge JSON_A JSON_B: B's fields over A's, without the script's own max_steps
+merge() { python3 -c "import json,sys; a=json.loads(sys.argv[1]); a.update(json.loads(sys.argv[2])); a.pop('max_steps',None); print(json.dumps(a))" "$1" "$2"; }
+names=(); tinys=(); trains=(); extras=(); smokes=()
+while IFS=$'\t' read -r name tiny train extra; do
+  [[ -z "$name" || "$name" == \#* ]] && continue
+  names+=("$name"); tinys+=("$tiny"); trains+=("$train"); [ "$extra" = "-" ] && extra=""; extras+=("$extra")
+done < "$RUNS"
+echo "== ${#names[@]} runs: ${names[*]}"
+for i in "${!names[@]}"; do
+  # shellcheck disable=SC2086
+  "$B" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} --tiny "${tinys[$i]}" \
+    --train "$(merge "${trains[$i]}" '{"steps":40,"log_every":10,"episodes":3000,"warmup":10}')" \
+    > "$OUT/${names[$i]}-smoke.log" 2>&1 &
+  smokes+=("$!")
+done
+wait "${smokes[@]}"   # not a bare `wait`: that would also wait for the log's tee
 left=$(( BUDGET - ($(date +%s) - T0) ))
-read -r steps max_s < <(python3 - "$per_step" "$left" "$RECIPE_STEPS" <<'PY'
-import sys
-per_step, left, recipe = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-usable = left - 60                 # 20,000 demonstration episodes (~15 s), loading, saving
-steps = min(recipe, int(usable / (per_step * 1.1)) // 500 * 500)
-print(max(steps, 500), int(left - 25))
+pids=()
+for i in "${!names[@]}"; do
+  n="${names[$i]}"
+  read -r steps max_s per_step < <(python3 - "/tmp/smoke-$n/train.json" "$left" "${trains[$i]}" <<'PY'
+import json, sys
+curve = json.load(open(sys.argv[1]))[-1]["curve"]
+per_step = (curve[-1]["seconds"] - curve[-2]["seconds"]) / (curve[-1]["step"] - curve[-2]["step"])
+left, cap = float(sys.argv[2]), json.loads(sys.argv[3]).get("max_steps", 10**9)
+usable = left - 75                  # demonstrations of the recipe's episodes, loading, saving
+steps = min(cap, int(usable / (per_step * 1.1)) // 100 * 100)
+print(max(steps, 100), int(left - 25), f"{per_step:.3f}")
 PY
-)
-echo "== ${per_step} s per step; ${left} s left -> ${steps} steps (max_seconds ${max_s})"
-"$B" --stage "$STAGE" --init models/tiny --out "$OUT/stage$STAGE" --device cuda \
-  --train "{\"steps\":$steps,\"max_seconds\":$max_s}"
-echo "==== train.sh rc=$? in $(( $(date +%s) - T0 )) s"
+) || { echo "== $n: smoke run failed (see $n-smoke.log)"; tail -5 "$OUT/$n-smoke.log"; continue; }
+  echo "== $n: ${per_step} s per step beside the others; ${left} s left -> ${steps} steps (max_seconds ${max_s})"
+  # shellcheck disable=SC2086
+  "$B" --out "$OUT/$n" --device "$DEVICE" ${extras[$i]} --tiny "${tinys[$i]}" \
+    --train "$(merge "${trains[$i]}" "{\"steps\":$steps,\"max_seconds\":$max_s}")" > "$OUT/$n.log" 2>&1 &
+  pids+=("$!:$n")
+done
+for p in "${pids[@]}"; do
+  wait "${p%%:*}"; echo "== ${p#*:}: rc=$?; $(tail -1 "$OUT/${p#*:}.log")"
+done
+# a call returns at most 8 files of at most 16 MiB: everything but this log goes back as one tar
+# in 15 MiB pieces (cat models.tar.part-* | tar -x)
+(cd "$OUT" && tar -cf - --exclude=train-log.txt --exclude='models.tar.part-*' -- * | split -b 15M - models.tar.part- \
+  && find . -mindepth 1 -maxdepth 1 ! -name train-log.txt ! -name 'models.tar.part-*' -exec rm -rf {} + && ls -l)
+echo "==== train.sh in $(( $(date +%s) - T0 )) s"
