@@ -15,6 +15,7 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context, Result};
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
+use wamachine_sim::paired::{wilson, Paired};
 use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult};
 use wamachine_sim::tiny::TinyModel;
 use wamachine_sim::{EpisodeSpec, OpenLoop, PolicyController, RandomController, Split};
@@ -111,6 +112,24 @@ fn pct(v: Option<f64>) -> String {
     v.map_or("-".into(), |x| format!("{:.1}%", 100.0 * x))
 }
 
+/// The 2 × 2 success table of `native` against `other` over their common episodes.
+fn paired(native: &ModeResult, other: &ModeResult) -> Option<Paired> {
+    let wins = |r: &ModeResult| r.outcomes.iter().map(|o| o.success).collect::<Vec<_>>();
+    Paired::new(&wins(native), &wins(other))
+}
+
+fn paired_json(t: &Paired) -> Value {
+    json!({
+        "both": t.both,
+        "won": t.won,
+        "lost": t.lost,
+        "neither": t.neither,
+        "mcnemar_p": t.mcnemar_p(),
+        "success_ratio": t.ratio(),
+        "success_ratio_95": t.ratio_interval().map(|ci| [ci.lo, ci.hi]),
+    })
+}
+
 pub fn run(args: EvalArgs) -> Result<ExitCode> {
     let device = wamachine_core::device::parse(&args.device).context("--device")?;
     if args.episodes == 0 {
@@ -174,27 +193,37 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     println!();
     print!("{}", report::bench_table(&runs));
     println!();
-    let native = results.iter().find(|r| r.mode == "native").map(|r| r.report.clone());
+    let native = results.iter().find(|r| r.mode == "native");
     for (r, run) in results.iter().zip(&runs) {
         let m = &r.report;
-        let retention = match (&native, m.success_rate) {
-            (Some(n), Some(s)) if r.mode != "native" => {
-                n.success_rate.filter(|&x| x > 0.0).map_or("-".into(), |x| format!("{:.1}% of native", 100.0 * s / x))
-            }
-            _ => "-".into(),
-        };
+        let (wins, n) = (r.outcomes.iter().filter(|o| o.success).count(), r.outcomes.len());
+        let interval = wilson(wins, n).map_or("-".into(), |w| format!("[{:.1}, {:.1}]", 100.0 * w.lo, 100.0 * w.hi));
         let layer_x = native
-            .as_ref()
             .filter(|_| m.layer_evals_per_replan > 0.0)
-            .map_or("-".into(), |n| format!("{:.2}x", n.layer_evals_per_replan / m.layer_evals_per_replan));
+            .map_or("-".into(), |n| format!("{:.2}x", n.report.layer_evals_per_replan / m.layer_evals_per_replan));
         println!(
-            "  {:<8} success {:>6} ({retention}); DiT layer evals/replan {:.1} ({layer_x}); paths: {} ({:.1} s)",
+            "  {:<8} success {:>6} {interval} ({wins}/{n}); DiT layer evals/replan {:.1} ({layer_x}); paths: {} ({:.1} s)",
             r.mode,
             pct(m.success_rate),
             m.layer_evals_per_replan,
             report::paths_line(run),
             r.seconds
         );
+        if let Some(t) = native.filter(|_| r.mode != "native").and_then(|n| paired(n, r)) {
+            let ratio = match (t.ratio(), t.ratio_interval()) {
+                (Some(x), Some(ci)) => {
+                    format!("{:.1}% of native [{:.1}, {:.1}]", 100.0 * x, 100.0 * ci.lo, 100.0 * ci.hi)
+                }
+                (Some(x), None) => format!("{:.1}% of native", 100.0 * x),
+                _ => "-".into(),
+            };
+            println!(
+                "           vs native on the same episodes: {ratio}; won {}, lost {} (McNemar p = {:.3})",
+                t.won,
+                t.lost,
+                t.mcnemar_p()
+            );
+        }
     }
 
     let mut baselines = Map::new();
@@ -225,6 +254,14 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     obj.insert("episodes".into(), json!(args.episodes));
     obj.insert("seed".into(), json!(args.seed));
     obj.insert("weights".into(), json!(dir.display().to_string()));
+    let modes = obj.get_mut("modes").and_then(Value::as_object_mut).expect("the modes object");
+    for r in &results {
+        let Some(entry) = modes.get_mut(&r.mode).and_then(Value::as_object_mut) else { continue };
+        entry.insert("gates".into(), r.gates.summary());
+        if let Some(t) = native.filter(|_| r.mode != "native").and_then(|n| paired(n, r)) {
+            entry.insert("paired_vs_native".into(), paired_json(&t));
+        }
+    }
     if !baselines.is_empty() {
         obj.insert("baselines".into(), Value::Object(baselines));
     }

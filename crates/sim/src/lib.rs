@@ -28,6 +28,7 @@
 //!   action chunks out;
 //! - [`demo`]: demonstrations in the Cosmos training layout (observation, action chunk,
 //!   future observation, value);
+//! - [`paired`]: two policies' successes on the same episodes compared (McNemar, success ratio);
 //! - [`tiny`]: the tiny Cosmos-Policy-architecture model trained on the task (training, the
 //!   model folder as a road policy, evaluation per mode).
 
@@ -35,6 +36,7 @@ pub mod config;
 pub mod controller;
 pub mod demo;
 pub mod env;
+pub mod paired;
 pub mod render;
 pub mod tiny;
 pub mod world;

@@ -60,6 +60,9 @@ pub struct GateSamples {
     /// Residual Rescaling attempts: cosine and relative fit error.
     pub rr_cos: Vec<f64>,
     pub rr_fit: Vec<f64>,
+    /// The same attempts by where they happened: `"<path> s<stage>"` (`+ " anticipatory"` for
+    /// a prefix step under the predicted condition) → (cos, fit, reused) of each attempt.
+    pub rr_by_step: BTreeMap<String, Vec<(f64, f64, bool)>>,
     /// TaskObservation Rebinding: the score S of every prefix checked, and its components e_m.
     pub or_score: Vec<f64>,
     pub or_components: BTreeMap<String, Vec<f64>>,
@@ -72,12 +75,18 @@ impl GateSamples {
             let TraceKind::Decision(d) = &event.kind else { continue };
             match d {
                 Decision::Residual {
-                    decision: RrDecision::Reuse { streams, .. } | RrDecision::Recompute { streams, .. },
+                    stage,
+                    path,
+                    anticipatory,
+                    decision: decision @ (RrDecision::Reuse { streams, .. } | RrDecision::Recompute { streams, .. }),
                     ..
                 } => {
+                    let reused = matches!(decision, RrDecision::Reuse { .. });
+                    let key = format!("{path} s{stage}{}", if *anticipatory { " anticipatory" } else { "" });
                     for s in streams {
                         g.rr_cos.push(s.cos);
                         g.rr_fit.push(s.fit);
+                        g.rr_by_step.entry(key.clone()).or_default().push((s.cos, s.fit, reused));
                     }
                 }
                 Decision::Rebind(OrDecision::Accept { score, .. } | OrDecision::Reject { score, .. }) => {
@@ -103,10 +112,26 @@ impl GateSamples {
     pub fn summary(&self) -> Value {
         let q = |v: &[f64]| json!((0..=10).map(|i| Self::quantile(v, i as f64 / 10.0)).collect::<Vec<_>>());
         let comps: serde_json::Map<String, Value> = self.or_components.iter().map(|(k, v)| (k.clone(), q(v))).collect();
+        let median = |v: Vec<f64>| Self::quantile(&v, 0.5);
+        let by_step: serde_json::Map<String, Value> = self
+            .rr_by_step
+            .iter()
+            .map(|(k, v)| {
+                let reused = v.iter().filter(|a| a.2).count();
+                let cell = json!({
+                    "attempts": v.len(),
+                    "reuse_rate": reused as f64 / v.len() as f64,
+                    "cos_median": median(v.iter().map(|a| a.0).collect()),
+                    "fit_median": median(v.iter().map(|a| a.1).collect()),
+                });
+                (k.clone(), cell)
+            })
+            .collect();
         json!({
             "rr_attempts": self.rr_cos.len(),
             "rr_cos_deciles": q(&self.rr_cos),
             "rr_fit_deciles": q(&self.rr_fit),
+            "rr_by_step": by_step,
             "or_checks": self.or_score.len(),
             "or_score_deciles": q(&self.or_score),
             "or_component_deciles": comps,
