@@ -34,7 +34,7 @@ use wamachine_vae::WanVae;
 use crate::adapter::Adapter;
 use crate::cosmos::{self, CosmosAdapter, CosmosEncoder};
 use crate::error::{PolicyError, Result};
-use crate::fastwam::{self, FastWamAdapter, FastWamEncoder};
+use crate::fastwam::{self, FastWamAdapter, FastWamCode, FastWamEncoder};
 use crate::motus::{self, MotusAdapter, MotusEncoders};
 use crate::policy::{Policy, WamPolicy};
 use crate::stats::DatasetStats;
@@ -601,7 +601,11 @@ pub fn fastwam(opts: &BuildOptions) -> Result<Built<WamPolicy<FastWamAdapter>>> 
     };
     let (h, w) = preprocess.size;
     let shift = fastwam_shift(&cfg);
-    let encoder = FastWamEncoder { vae: Arc::new(vae), preprocess, replan_steps: shift, video_ratio: 4 };
+    let encoder = FastWamEncoder {
+        code: FastWamCode::Vae { vae: Arc::new(vae), preprocess },
+        replan_steps: shift,
+        video_ratio: 4,
+    };
     let text = TextStage::new(tokenizer(cfg.sizes.text_len, Clean::Whitespace)?, umt5(opts, cfg.video.text_dim)?);
     let adapter = FastWamAdapter::new(model, [3, h, w])
         .with_encoder(encoder)?

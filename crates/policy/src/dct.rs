@@ -156,13 +156,115 @@ impl DctCode {
     }
 }
 
+/// Images ↔ standardised latent frames: the block-DCT code of `image_size²` frames with its
+/// per-channel statistics, independent of any model's sample layout.
+#[derive(Clone, Debug)]
+pub struct DctImageCode {
+    dct: DctCode,
+    stats: LatentStats,
+}
+
+impl DctImageCode {
+    /// The code of `block × block` pixel blocks, DCT orders up to `max_order`, for
+    /// `image_size²` frames, standardised with `stats` (one mean / std per latent channel).
+    pub fn new(block: usize, max_order: usize, image_size: usize, stats: LatentStats) -> Result<Self> {
+        if block == 0 || !image_size.is_multiple_of(block) {
+            return Err(PolicyError::Usage(format!("dct: {block}×{block} blocks do not tile a {image_size}² image")));
+        }
+        if max_order > 2 * (block - 1) || dct_terms(max_order) > block * block {
+            return Err(PolicyError::Usage(format!("dct: order {max_order} does not fit a {block}×{block} block")));
+        }
+        let dct = DctCode::new(block, max_order, image_size);
+        let c = 3 * dct.terms;
+        if stats.mean.len() != c || stats.std.len() != c {
+            return Err(PolicyError::Usage(format!(
+                "dct: {c} latent channels, but {} / {} statistics",
+                stats.mean.len(),
+                stats.std.len()
+            )));
+        }
+        Ok(Self { dct, stats })
+    }
+
+    pub fn stats(&self) -> &LatentStats {
+        &self.stats
+    }
+
+    /// Side of the square frames it codes.
+    pub fn image_size(&self) -> usize {
+        self.dct.image_size
+    }
+
+    /// Latent channels C = 3 colours × kept terms.
+    pub fn channels(&self) -> usize {
+        3 * self.dct.terms
+    }
+
+    /// Side of a frame's latent grid, `image_size / block`.
+    pub fn latent_side(&self) -> usize {
+        self.dct.side
+    }
+
+    /// The standardised latent frame `[C, H, W]` of an image.
+    pub fn encode_image(&self, image: &Image) -> Vec<f32> {
+        let mut code = self.dct.encode(image);
+        let plane = self.dct.side * self.dct.side;
+        for (k, chunk) in code.chunks_mut(plane).enumerate() {
+            for v in chunk {
+                *v = (*v - self.stats.mean[k]) / self.stats.std[k];
+            }
+        }
+        code
+    }
+
+    /// The image (in [0, 1]) of a standardised latent frame `[C, H, W]`.
+    pub fn decode_image(&self, frame: &[f32]) -> Image {
+        let plane = self.dct.side * self.dct.side;
+        let raw: Vec<f32> =
+            frame.iter().enumerate().map(|(i, v)| v * self.stats.std[i / plane] + self.stats.mean[i / plane]).collect();
+        self.dct.decode(&raw, true)
+    }
+
+    /// The latent `[C, H, n·W]` of `n` images side by side (`[image_0 | image_1 | …]`): the code
+    /// of their horizontal concatenation, since the blocks are coded independently.
+    pub fn encode_row(&self, images: &[&Image]) -> Vec<f32> {
+        let codes: Vec<Vec<f32>> = images.iter().map(|im| self.encode_image(im)).collect();
+        let side = self.dct.side;
+        let mut out = Vec::with_capacity(codes.len() * codes.first().map_or(0, Vec::len));
+        for row in 0..self.channels() * side {
+            for code in &codes {
+                out.extend_from_slice(&code[row * side..(row + 1) * side]);
+            }
+        }
+        out
+    }
+
+    /// The `n` images of a side-by-side latent `[C, H, n·W]` ([`DctImageCode::encode_row`]).
+    pub fn decode_row(&self, latent: &[f32], n: usize) -> Result<Vec<Image>> {
+        let side = self.dct.side;
+        if n == 0 || latent.len() != n * self.channels() * side * side {
+            return Err(PolicyError::Usage(format!(
+                "dct: a row of {n} frames has {} latent values, not {}",
+                n * self.channels() * side * side,
+                latent.len()
+            )));
+        }
+        Ok((0..n)
+            .map(|k| {
+                let frame: Vec<f32> =
+                    latent.chunks(n * side).flat_map(|row| row[k * side..(k + 1) * side].iter().copied()).collect();
+                self.decode_image(&frame)
+            })
+            .collect())
+    }
+}
+
 /// Images ↔ latent frames of one Cosmos config, and the sample-buffer layout.
 #[derive(Clone, Debug)]
 pub struct DctCodec {
     layout: Layout,
     channels: usize,
-    dct: DctCode,
-    stats: LatentStats,
+    code: DctImageCode,
 }
 
 impl DctCodec {
@@ -188,7 +290,8 @@ impl DctCodec {
                 cfg.in_channels
             )));
         }
-        Ok(Self { layout: cfg.layout.clone(), channels: cfg.in_channels, dct, stats })
+        let code = DctImageCode::new(block, max_order, image_size, stats)?;
+        Ok(Self { layout: cfg.layout.clone(), channels: cfg.in_channels, code })
     }
 
     pub fn layout(&self) -> &Layout {
@@ -196,12 +299,12 @@ impl DctCodec {
     }
 
     pub fn stats(&self) -> &LatentStats {
-        &self.stats
+        self.code.stats()
     }
 
     /// Side of the square frames it codes.
     pub fn image_size(&self) -> usize {
-        self.dct.image_size
+        self.code.image_size()
     }
 
     /// Values of one latent frame (C·H·W).
@@ -226,22 +329,12 @@ impl DctCodec {
 
     /// The standardised latent frame `[C, H, W]` of an image.
     pub fn encode_image(&self, image: &Image) -> Vec<f32> {
-        let mut code = self.dct.encode(image);
-        let plane = self.dct.side * self.dct.side;
-        for (k, chunk) in code.chunks_mut(plane).enumerate() {
-            for v in chunk {
-                *v = (*v - self.stats.mean[k]) / self.stats.std[k];
-            }
-        }
-        code
+        self.code.encode_image(image)
     }
 
     /// The image (in [0, 1]) of a standardised latent frame `[C, H, W]`.
     pub fn decode_image(&self, frame: &[f32]) -> Image {
-        let plane = self.dct.side * self.dct.side;
-        let raw: Vec<f32> =
-            frame.iter().enumerate().map(|(i, v)| v * self.stats.std[i / plane] + self.stats.mean[i / plane]).collect();
-        self.dct.decode(&raw, true)
+        self.code.decode_image(frame)
     }
 
     /// Latent frame `t` `[C, H, W]` of a sample buffer.
@@ -290,7 +383,8 @@ impl DctCodec {
 
     /// Frame `t` filled with the code of a black image.
     pub fn put_blank(&self, buf: &mut [f32], t: usize) {
-        let blank = self.encode_image(&Image::filled(self.dct.image_size, self.dct.image_size, 3, 0.0));
+        let s = self.image_size();
+        let blank = self.encode_image(&Image::filled(s, s, 3, 0.0));
         self.put_frame(buf, t, &blank);
     }
 
@@ -344,7 +438,7 @@ mod tests {
         let images: Vec<Image> = (0..4).map(image).collect();
         let stats = LatentStats::fit(8, 2, 16, &images);
         let codec = DctCodec::new(&cfg(2), 8, 2, 16, stats).unwrap();
-        let dct = &codec.dct;
+        let dct = &codec.code.dct;
         let n = 64;
         for i in 0..dct.terms {
             for j in 0..dct.terms {
@@ -364,6 +458,25 @@ mod tests {
             let err = back.data().iter().zip(want.data()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(err < 1e-5, "{err}");
         }
+    }
+
+    #[test]
+    fn a_row_of_frames_is_their_codes_side_by_side() {
+        let images: Vec<Image> = (0..2).map(image).collect();
+        let code = DctImageCode::new(8, 2, 16, LatentStats::fit(8, 2, 16, &images)).unwrap();
+        let row = code.encode_row(&[&images[0], &images[1]]);
+        // [C, 2, 4]: columns 0..2 from the first image, 2..4 from the second
+        let (a, b) = (code.encode_image(&images[0]), code.encode_image(&images[1]));
+        for r in 0..code.channels() * 2 {
+            assert_eq!(&row[r * 4..r * 4 + 2], &a[r * 2..r * 2 + 2]);
+            assert_eq!(&row[r * 4 + 2..r * 4 + 4], &b[r * 2..r * 2 + 2]);
+        }
+        let back = code.decode_row(&row, 2).unwrap();
+        assert_eq!(back[0].data(), code.decode_image(&a).data());
+        assert_eq!(back[1].data(), code.decode_image(&b).data());
+        assert!(code.decode_row(&row, 3).is_err());
+        assert!(DctImageCode::new(8, 2, 12, LatentStats::identity(18)).is_err(), "blocks do not tile");
+        assert!(DctImageCode::new(8, 2, 16, LatentStats::identity(9)).is_err(), "statistics mismatch");
     }
 
     #[test]

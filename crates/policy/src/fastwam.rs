@@ -31,6 +31,13 @@
 //! and wrist halves. Fast-WAM predicts no proprio: the predicted state is the current one (the
 //! profile scores the two images only, in [−1, 1]).
 //!
+//! **DCT** ([`FastWamCode::Dct`], the models trained on the reacher task, `crates/sim`): the
+//! camera frames in [0, 1] as rendered (resized to the code's size), each block-DCT coded
+//! ([`crate::dct`]) and laid side by side `[primary | wrist]` along the latent width (the code of
+//! their concatenation); one latent frame per video frame (no temporal compression), so ψ is
+//! latent frame `i` of the final video as it is, its two halves decoded to the predicted images
+//! (and kept as the predicted `latent`); the OR score reads the images mapped to [−1, 1].
+//!
 //! **Latent level** (no encoder, [`FastWamAdapter::new`]): observations carry `latent`
 //! `[1, C, 1, H, W]`, `state` and `primary` / `wrist` images compared as they are by the OR
 //! score.
@@ -52,6 +59,7 @@ use wamachine_stateful::{
 use wamachine_vae::WanVae;
 
 use crate::adapter::{Adapter, Camera, RawInputs};
+use crate::dct::DctImageCode;
 use crate::error::{PolicyError, Result};
 use crate::image::Image;
 use crate::observation::RawObservation;
@@ -117,11 +125,77 @@ pub fn latents_for_frame(i: usize, stride: usize) -> usize {
     1 + i.div_ceil(stride)
 }
 
-/// The VAE and the preprocessing of the pixel road.
+/// Two DCT-coded cameras side by side must be the DiT's latent grid and channels.
+pub fn check_dct_geometry(code: &DctImageCode, cfg: &wamachine_fastwam::Config) -> Result<()> {
+    let (side, s) = (code.latent_side(), &cfg.sizes);
+    if (side, 2 * side, code.channels()) != (s.latent_height, s.latent_width, cfg.video.in_dim) {
+        return Err(PolicyError::Usage(format!(
+            "fastwam: two DCT-coded {0}² cameras side by side give {1} × {side} × {2} latents, the DiT expects {3} × {4} × {5}",
+            code.image_size(),
+            code.channels(),
+            2 * side,
+            cfg.video.in_dim,
+            s.latent_height,
+            s.latent_width
+        )));
+    }
+    Ok(())
+}
+
+/// ψ of the DCT road: the predicted latent frame `[1, C, 1, H, 2W]` as the predicted `latent`,
+/// its halves decoded to the `primary` and `wrist` images; the state is the current one.
+fn dct_forecast(code: &DctImageCode, frame: &Tensor, current: &Observation) -> ModelResult<Observation> {
+    let device = frame.device().clone();
+    let images =
+        code.decode_row(&frame.flatten_all()?.to_vec1::<f32>()?, CAMERAS.len()).map_err(crate::error::model_err)?;
+    let chw = |im: &Image| im.to_chw(&device).map_err(crate::error::model_err);
+    Ok(Observation::new(current.index + 1)
+        .with("latent", frame.contiguous()?)
+        .with("primary", chw(&images[0])?)
+        .with("wrist", chw(&images[1])?)
+        .with("state", current.get("state")?.clone()))
+}
+
+/// How camera frames become the first-frame latent and the final video becomes ψ's frames.
+#[derive(Clone)]
+pub enum FastWamCode {
+    /// The Wan2.2 VAE with LIBERO preprocessing.
+    Vae { vae: Arc<WanVae>, preprocess: Preprocess },
+    /// The block-DCT code of each camera frame (frames in [0, 1]), side by side (module docs).
+    Dct(Arc<DctImageCode>),
+}
+
+impl FastWamCode {
+    /// The model image size (H, W) of one camera.
+    fn size(&self) -> (usize, usize) {
+        match self {
+            FastWamCode::Vae { preprocess, .. } => preprocess.size,
+            FastWamCode::Dct(code) => (code.image_size(), code.image_size()),
+        }
+    }
+
+    /// Pixel frames per latent frame after the first (the VAE's 4; 1 for the DCT).
+    fn temporal_stride(&self) -> usize {
+        match self {
+            FastWamCode::Vae { vae, .. } => vae.config().temporal_stride(),
+            FastWamCode::Dct(_) => 1,
+        }
+    }
+
+    /// A model image `[3, h, w]` in [−1, 1] (the OR score's image space).
+    fn signed_pixels(&self, t: &Tensor) -> ModelResult<Tensor> {
+        let t = t.to_dtype(DType::F32)?;
+        Ok(match self {
+            FastWamCode::Vae { .. } => t,
+            FastWamCode::Dct(_) => t.affine(2.0, -1.0)?,
+        })
+    }
+}
+
+/// The image code and ψ's frame choice of the pixel road.
 #[derive(Clone)]
 pub struct FastWamEncoder {
-    pub vae: Arc<WanVae>,
-    pub preprocess: Preprocess,
+    pub code: FastWamCode,
     /// Actions executed per replan (10 of 32), for ψ's frame choice.
     pub replan_steps: usize,
     /// Control steps per decoded video frame (`action_video_freq_ratio` 4).
@@ -167,6 +241,8 @@ pub struct FastWamAdapter {
     model: FastWam,
     encoder: Option<FastWamEncoder>,
     text: Option<Tensor>,
+    /// Put in front of the instruction to make the prompt ([`PROMPT`] by default).
+    prompt_prefix: String,
     stats: Option<Stats>,
     precision: SchedulePrecision,
     spec: ModelSpec,
@@ -219,6 +295,7 @@ impl FastWamAdapter {
             model,
             encoder: None,
             text: None,
+            prompt_prefix: PROMPT.to_string(),
             stats: None,
             precision: SchedulePrecision::F32,
             spec,
@@ -231,14 +308,23 @@ impl FastWamAdapter {
     /// The pixel road: the cameras through `encoder` (geometry checked against the latent grid).
     pub fn with_encoder(mut self, encoder: FastWamEncoder) -> Result<Self> {
         let cfg = self.model.config();
-        check_geometry(&encoder.preprocess, encoder.vae.config(), &cfg.sizes)?;
-        let (h, w) = encoder.preprocess.size;
+        let raw = match &encoder.code {
+            FastWamCode::Vae { vae, preprocess } => {
+                check_geometry(preprocess, vae.config(), &cfg.sizes)?;
+                preprocess.raw
+            }
+            FastWamCode::Dct(code) => {
+                check_dct_geometry(code, cfg)?;
+                self.inputs.frame_max = 1.0;
+                (code.image_size(), code.image_size())
+            }
+        };
+        let (h, w) = encoder.code.size();
         self.spec.observation = vec![
             FieldSpec::new("primary", [3, h, w]),
             FieldSpec::new("wrist", [3, h, w]),
             FieldSpec::new("state", [cfg.proprio_dim]),
         ];
-        let raw = encoder.preprocess.raw;
         self.inputs.cameras = CAMERAS.iter().map(|name| Camera { name: name.to_string(), size: raw }).collect();
         self.encoder = Some(encoder);
         Ok(self)
@@ -255,6 +341,13 @@ impl FastWamAdapter {
             actions: MinMax::new(&actions.min, &actions.max)?,
         });
         Ok(self)
+    }
+
+    /// Prompts are `prefix + instruction` (the LIBERO template by default; `""`: the
+    /// instruction as it is, for instruction encoders keyed by it).
+    pub fn with_prompt_prefix(mut self, prefix: &str) -> Self {
+        self.prompt_prefix = prefix.to_string();
+        self
     }
 
     /// `[1, L_t, text_dim]`: the umT5 embedding of the episode's prompt (padded rows zeroed).
@@ -316,8 +409,18 @@ impl FastWamAdapter {
         }
         let encoder = self.encoder.as_ref().ok_or("fastwam: a latent-level adapter needs `latent`")?;
         let s = &self.model.config().sizes;
-        let image = Tensor::cat(&[observation.get("primary")?, observation.get("wrist")?], 2)?;
-        let latent = encoder.vae.encode(&image.unsqueeze(1)?.unsqueeze(0)?)?;
+        let latent = match &encoder.code {
+            FastWamCode::Vae { vae, .. } => {
+                let image = Tensor::cat(&[observation.get("primary")?, observation.get("wrist")?], 2)?;
+                vae.encode(&image.unsqueeze(1)?.unsqueeze(0)?)?
+            }
+            FastWamCode::Dct(code) => {
+                let image = |name: &str| Image::from_chw(observation.get(name)?).map_err(crate::error::model_err);
+                let row = code.encode_row(&[&image("primary")?, &image("wrist")?]);
+                let side = code.latent_side();
+                Tensor::from_vec(row, (1, code.channels(), 1, side, 2 * side), observation.get("state")?.device())?
+            }
+        };
         let (_, _, t, h, w) = latent.dims5()?;
         if (t, h, w) != (1, s.latent_height, s.latent_width) {
             return Err(ModelError::msg(format!(
@@ -438,13 +541,17 @@ impl WamModel for FastWamAdapter {
     ) -> ModelResult<Option<Observation>> {
         let Some(encoder) = &self.encoder else { return Ok(None) };
         let video = samples.first().ok_or("no video sample")?.tracks[0].to_dtype(DType::F32)?;
-        let stride = encoder.vae.config().temporal_stride();
+        let stride = encoder.code.temporal_stride();
         let latents = video.dim(2)?;
         let i = predicted_frame(encoder.replan_steps, encoder.video_ratio, 1 + stride * latents.saturating_sub(1));
+        let vae = match &encoder.code {
+            FastWamCode::Vae { vae, .. } => vae,
+            FastWamCode::Dct(code) => return Ok(Some(dct_forecast(code, &video.narrow(2, i, 1)?, current)?)),
+        };
         // the decoder is causal: frame i needs only the latents up to the one it comes from
-        let decoded = encoder.vae.decode(&video.narrow(2, 0, latents_for_frame(i, stride))?)?;
+        let decoded = vae.decode(&video.narrow(2, 0, latents_for_frame(i, stride))?)?;
         let frame = decoded.narrow(2, i, 1)?.squeeze(2)?.squeeze(0)?;
-        let w = encoder.preprocess.size.1;
+        let w = encoder.code.size().1;
         Ok(Some(
             Observation::new(current.index + 1)
                 .with("primary", frame.narrow(2, 0, w)?.contiguous()?)
@@ -456,16 +563,16 @@ impl WamModel for FastWamAdapter {
     /// Profile §5: primary and wrist RGB in [−1, 1] (weights = pixel counts in the profile); at
     /// latent level every field as it is.
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
-        if self.encoder.is_none() {
+        let Some(encoder) = &self.encoder else {
             return score_every_field(predicted, real);
-        }
+        };
         CAMERAS
             .iter()
             .map(|c| {
                 Ok(ScoreInput {
                     name: c.to_string(),
-                    predicted: predicted.get(c)?.to_dtype(DType::F32)?,
-                    real: real.get(c)?.to_dtype(DType::F32)?,
+                    predicted: encoder.code.signed_pixels(predicted.get(c)?)?,
+                    real: encoder.code.signed_pixels(real.get(c)?)?,
                     delta: None,
                 })
             })
@@ -479,7 +586,7 @@ impl Adapter for FastWamAdapter {
     }
 
     fn prompt(&self, instruction: &str) -> String {
-        format!("{PROMPT}{instruction}")
+        format!("{}{instruction}", self.prompt_prefix)
     }
 
     fn with_instruction(&self, _prompt: &str, text: &Tensor) -> Result<Self> {
@@ -493,7 +600,11 @@ impl Adapter for FastWamAdapter {
         let device = &self.spec.device;
         let mut obs = Observation::new(index);
         for camera in CAMERAS {
-            let image = encoder.preprocess.image(raw.camera(camera, &CAMERAS)?)?;
+            let raw = raw.camera(camera, &CAMERAS)?;
+            let image = match &encoder.code {
+                FastWamCode::Vae { preprocess, .. } => preprocess.image(raw)?,
+                FastWamCode::Dct(code) => raw.resize(code.image_size(), code.image_size())?,
+            };
             obs.insert(camera, image.to_chw(device)?);
         }
         let dims = self.model.config().proprio_dim;

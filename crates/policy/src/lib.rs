@@ -68,7 +68,7 @@ pub use adapter::{Adapter, Camera, RawInputs};
 pub use cosmos::{CosmosAdapter, CosmosEncoder};
 pub use episode::{run_episode, EnvStep, Environment, EpisodeStart};
 pub use error::{PolicyError, Result};
-pub use fastwam::{FastWamAdapter, FastWamEncoder};
+pub use fastwam::{FastWamAdapter, FastWamCode, FastWamEncoder};
 pub use image::Image;
 pub use motus::{MotusAdapter, MotusEncoders};
 pub use observation::RawObservation;

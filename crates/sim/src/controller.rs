@@ -18,6 +18,9 @@ use crate::world::{mix, Action, EpisodeSpec, TaskObservation, World};
 pub enum SimError {
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// Settings that do not fit together (e.g. a clip layout and the task's chunk).
+    #[error("{0}")]
+    Invalid(String),
     #[error("controller `{controller}` returned an empty chunk at step {step}")]
     EmptyChunk { controller: String, step: usize },
     #[error("controller `{controller}` failed at step {step}: {source}")]

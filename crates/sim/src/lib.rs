@@ -29,14 +29,18 @@
 //! - [`demo`]: demonstrations in the Cosmos training layout (observation, action chunk,
 //!   future observation, value);
 //! - [`tiny`]: the tiny Cosmos-Policy-architecture model trained on the task (training, the
-//!   model folder as a road policy, evaluation per mode).
+//!   model folder as a road policy, evaluation per mode);
+//! - [`fastwam`]: a small Fast-WAM-IDM trained on the task (clips, training, the model folder);
+//! - [`training`]: the optimisation pieces both trainers share.
 
 pub mod config;
 pub mod controller;
 pub mod demo;
 pub mod env;
+pub mod fastwam;
 pub mod render;
 pub mod tiny;
+pub mod training;
 pub mod world;
 
 pub use config::{ConfigError, Range, TaskConfig};

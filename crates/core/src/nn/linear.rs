@@ -99,14 +99,10 @@ impl Linear {
     }
 
     /// Output rows `start..start + len` as a linear of their own (views of the weight and bias,
-    /// no copy): one projection of a [`Linear::stacked`]. Loaded weights only.
+    /// no copy): one projection of a [`Linear::stacked`]. Of trainable parts, the rows of their
+    /// current values (differentiable): use it for one forward, before the next optimizer update.
     pub fn rows(&self, start: usize, len: usize) -> Result<Self> {
-        let rows = |c: &Combined| match c {
-            Combined::Once(t) => Ok(Combined::Once(t.narrow(0, start, len)?)),
-            Combined::PerUse(..) => {
-                candle_core::bail!("linear rows {start}..{}: the weights are trainable parts", start + len)
-            }
-        };
+        let rows = |c: &Combined| Ok::<_, candle_core::Error>(Combined::Once(c.get()?.narrow(0, start, len)?));
         Ok(Self { weight: rows(&self.weight)?, bias: self.bias.as_ref().map(rows).transpose()? })
     }
 
@@ -265,6 +261,13 @@ mod tests {
             let g = grads.get(data[name].as_tensor()).expect("a gradient for each part");
             assert_eq!(g.to_vec2::<f32>().unwrap(), vec![vec![2., 1.]], "{name}");
         }
-        assert!(lin.rows(0, 1).is_err(), "rows of trainable parts");
+        drop(data);
+        // rows of the parts' current values, with the gradient reaching the part they come from
+        let second = lin.rows(1, 1).unwrap().forward(&Tensor::new(&[[2f32, 1.]], d).unwrap()).unwrap();
+        assert_eq!(second.to_vec2::<f32>().unwrap(), vec![vec![3.]]);
+        let grads = second.sum_all().unwrap().backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        assert_eq!(grads.get(data["b.weight"].as_tensor()).unwrap().to_vec2::<f32>().unwrap(), vec![vec![2., 1.]]);
+        assert_eq!(grads.get(data["a.weight"].as_tensor()).unwrap().to_vec2::<f32>().unwrap(), vec![vec![0., 0.]]);
     }
 }

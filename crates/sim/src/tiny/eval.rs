@@ -11,15 +11,42 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
-use wamachine_policy::{run_episode, PolicyError};
+use wamachine_policy::{run_episode, Policy, PolicyError};
 use wamachine_stateful::{
     Decision, EpisodeReport, Execution, Mode, ModeDetails, ModeReport, OrDecision, Profile, RrDecision, TraceKind,
 };
 
+use crate::config::TaskConfig;
 use crate::controller::EpisodeOutcome;
 use crate::env::SimEnv;
 use crate::tiny::model::TinyModel;
 use crate::world::Split;
+
+/// A trained model folder of the task as a road policy (the tiny Cosmos model, the Fast-WAM one).
+pub trait TrainedModel {
+    /// The task it was trained on (and is evaluated on).
+    fn task(&self) -> &TaskConfig;
+
+    /// A short size label, e.g. `D96-L8`.
+    fn size_label(&self) -> String;
+
+    /// The model as a policy under `profile`; `seed` is the base seed of the noise.
+    fn policy(&self, profile: Profile, seed: u64) -> Result<Box<dyn Policy>, PolicyError>;
+}
+
+impl TrainedModel for TinyModel {
+    fn task(&self) -> &TaskConfig {
+        &self.file().task
+    }
+
+    fn size_label(&self) -> String {
+        self.file().tiny.size_label()
+    }
+
+    fn policy(&self, profile: Profile, seed: u64) -> Result<Box<dyn Policy>, PolicyError> {
+        Ok(Box::new(TinyModel::policy(self, profile, seed)?))
+    }
+}
 
 /// What to run.
 #[derive(Clone, Debug)]
@@ -164,21 +191,20 @@ impl EvalReport {
 
 /// Runs one mode over the episodes; `progress` sees every finished episode.
 pub fn evaluate_mode(
-    model: &TinyModel,
+    model: &dyn TrainedModel,
     profile: &Profile,
     mode: Mode,
     opts: &EvalOptions,
     mut progress: impl FnMut(&EpisodeOutcome),
 ) -> Result<ModeResult, PolicyError> {
     let started = Instant::now();
-    let mut policy = model
-        .policy(profile.clone().with_mode(mode), opts.seed)?
-        .with_execution(opts.execution)
-        .with_compare_native(opts.compare_native && mode != Mode::Native);
-    let mut env = SimEnv::new(model.file().task.clone(), opts.split, opts.first);
+    let mut policy = model.policy(profile.clone().with_mode(mode), opts.seed)?;
+    policy.set_execution(opts.execution);
+    policy.set_compare_native(opts.compare_native && mode != Mode::Native);
+    let mut env = SimEnv::new(model.task().clone(), opts.split, opts.first);
     let mut reports: Vec<EpisodeReport> = Vec::with_capacity(opts.episodes as usize);
     for episode in 0..opts.episodes {
-        reports.push(run_episode(&mut policy, &mut env, episode, opts.max_replans, &mut |_| ())?);
+        reports.push(run_episode(policy.as_mut(), &mut env, episode, opts.max_replans, &mut |_| ())?);
         if let Some(o) = env.outcomes().last() {
             progress(o);
         }
@@ -195,7 +221,7 @@ pub fn evaluate_mode(
 }
 
 /// Runs every mode of `opts` on the same episodes.
-pub fn evaluate(model: &TinyModel, profile: &Profile, opts: &EvalOptions) -> Result<EvalReport, PolicyError> {
+pub fn evaluate(model: &dyn TrainedModel, profile: &Profile, opts: &EvalOptions) -> Result<EvalReport, PolicyError> {
     let modes = opts.modes.iter().map(|&m| evaluate_mode(model, profile, m, opts, |_| ())).collect::<Result<_, _>>()?;
     Ok(EvalReport { split: opts.split, first: opts.first, episodes: opts.episodes, modes })
 }

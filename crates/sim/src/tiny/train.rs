@@ -11,8 +11,8 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -25,6 +25,7 @@ use crate::controller::{Expert, SimError};
 use crate::demo::{demonstrations, DemoConfig, Sample};
 use crate::render::Frame;
 use crate::tiny::spec::TinySpec;
+use crate::training::{self, lr_at, AdamPair, Ema, Init};
 use crate::world::{EpisodeSpec, Split, TaskObservation, CONTEXT_DIM, CONTEXT_TOKENS};
 use wamachine_policy::dct::{DctCodec, LatentStats};
 
@@ -114,12 +115,7 @@ impl TrainConfig {
     }
 
     fn lr_at(&self, step: usize) -> f64 {
-        if step < self.warmup {
-            return self.lr * (step + 1) as f64 / self.warmup as f64;
-        }
-        let span = (self.steps - self.warmup).max(1) as f64;
-        let p = ((step - self.warmup) as f64 / span).min(1.0);
-        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * p).cos())
+        lr_at(self.lr, self.min_lr, self.warmup, self.steps, step)
     }
 }
 
@@ -209,29 +205,20 @@ impl Compact {
 
 /// Initialises every variable of a freshly built model in place (module docs).
 pub fn initialize(varmap: &VarMap, seed: u64) -> candle_core::Result<()> {
-    let data = varmap.data().lock().expect("varmap lock");
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
+    training::initialize(varmap, seed, |name, dims| {
         let zero = name.contains("adaln_modulation") && name.ends_with(".2.weight")
             || name.ends_with("t_embedder.1.linear_2.weight")
             || name.ends_with("final_layer.linear.weight");
-        let values: Vec<f32> = if name.ends_with("norm.weight") {
-            vec![1.0; var.elem_count()]
+        if name.ends_with("norm.weight") {
+            Init::Ones
         } else if zero {
-            vec![0.0; var.elem_count()]
+            Init::Zeros
         } else {
             // Xavier-uniform-like normal: std = sqrt(2 / (fan_in + fan_out)).
             let (fan_out, fan_in) = (dims[0], dims.get(1).copied().unwrap_or(1));
-            let std = (2.0 / (fan_in + fan_out) as f64).sqrt();
-            (0..var.elem_count()).map(|_| (std * rng.sample::<f64, _>(StandardNormal)) as f32).collect()
-        };
-        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
-    }
-    Ok(())
+            Init::Normal { std: (2.0 / (fan_in + fan_out) as f64).sqrt() }
+        }
+    })
 }
 
 /// A trainable model: the Cosmos DiT built from a `VarMap` (keys `net.…`, as the official
@@ -284,65 +271,6 @@ impl Trainable {
         let action = (l.read_actions(&pred.detach())? - l.read_actions(x0)?)?.sqr()?.flatten_from(1)?.mean(1)?;
         Ok((loss, action))
     }
-}
-
-/// Exponential moving average of every variable, warmed up as `min(decay, (1+n)/(10+n))`.
-struct Ema {
-    decay: f64,
-    vars: Vec<(candle_core::Var, Tensor)>,
-}
-
-impl Ema {
-    fn new(varmap: &VarMap, decay: f64) -> candle_core::Result<Self> {
-        let data = varmap.data().lock().expect("varmap lock");
-        let vars = data
-            .values()
-            .map(|v| Ok((v.clone(), v.as_tensor().detach().copy()?)))
-            .collect::<candle_core::Result<_>>()?;
-        Ok(Self { decay, vars })
-    }
-
-    fn update(&mut self, step: usize) -> candle_core::Result<()> {
-        if self.decay <= 0.0 {
-            return Ok(());
-        }
-        let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
-        for (var, avg) in &mut self.vars {
-            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
-        }
-        Ok(())
-    }
-
-    /// Writes the averages into the variables (the model then holds the EMA weights).
-    fn store(&self, _varmap: &VarMap) -> candle_core::Result<()> {
-        if self.decay <= 0.0 {
-            return Ok(());
-        }
-        for (var, avg) in &self.vars {
-            var.set(avg)?;
-        }
-        Ok(())
-    }
-}
-
-/// Global-norm gradient clipping; returns the norm before clipping.
-fn clip(grads: &mut candle_core::backprop::GradStore, vars: &[Var], max_norm: f64) -> candle_core::Result<f64> {
-    let mut sq = 0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = sq.sqrt();
-    if max_norm > 0.0 && norm > max_norm {
-        let scale = max_norm / norm;
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
-            }
-        }
-    }
-    Ok(norm)
 }
 
 /// Errors of a training run.
@@ -427,11 +355,7 @@ pub fn train(
     if let Some(path) = &tc.init {
         model.varmap.load(path)?;
     }
-    let vars = model.varmap.all_vars();
-    let (decay, no_decay): (Vec<Var>, Vec<Var>) = vars.iter().cloned().partition(|v| v.rank() >= 2);
-    let params = |wd| ParamsAdamW { lr: tc.lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay: wd };
-    let mut opt_decay = AdamW::new(decay, params(tc.weight_decay))?;
-    let mut opt_plain = AdamW::new(no_decay, params(0.0))?;
+    let mut opt = AdamPair::new(&model.varmap, tc.lr, tc.weight_decay)?;
 
     let mut ema = Ema::new(&model.varmap, tc.ema_decay)?;
     let mut steps_done = 0;
@@ -441,8 +365,6 @@ pub fn train(
     let n = codec.sample_len();
     for step in 0..tc.steps {
         let lr = tc.lr_at(step);
-        opt_decay.set_learning_rate(lr);
-        opt_plain.set_learning_rate(lr);
         let t_data = Instant::now();
         let picks: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..data.len())).collect();
         let mut x0 = Vec::with_capacity(tc.batch * n);
@@ -466,20 +388,15 @@ pub fn train(
         let t_fwd = Instant::now();
         let (losses, action) = model.losses(&x0, &text, &sigma, &eps)?;
         let loss = losses.mean_all()?;
-        let t_bwd = Instant::now();
-        let mut grads = loss.backward()?;
         let t_opt = Instant::now();
-        clip(&mut grads, &vars, tc.grad_clip)?;
-        opt_decay.step(&grads)?;
-        opt_plain.step(&grads)?;
+        opt.step(&loss, lr, tc.grad_clip)?;
         ema.update(step)?;
         steps_done = step + 1;
         if std::env::var_os("TRAIN_PROFILE").is_some() {
             eprintln!(
-                "profile: data {:.3} s, forward {:.3} s, backward {:.3} s, optimizer {:.3} s",
+                "profile: data {:.3} s, forward {:.3} s, backward + optimizer {:.3} s",
                 (t_fwd - t_data).as_secs_f64(),
-                (t_bwd - t_fwd).as_secs_f64(),
-                (t_opt - t_bwd).as_secs_f64(),
+                (t_opt - t_fwd).as_secs_f64(),
                 t_opt.elapsed().as_secs_f64()
             );
         }
@@ -502,7 +419,7 @@ pub fn train(
             break;
         }
     }
-    ema.store(&model.varmap)?;
+    ema.store()?;
     let report = TrainReport {
         task: task.clone(),
         tiny: tiny.clone(),

@@ -1,0 +1,111 @@
+//! Trains the reacher Fast-WAM model (crates/sim/src/fastwam) and writes
+//! `OUT/weights.safetensors` (official Fast-WAM key names), `OUT/config.json` and
+//! `OUT/train.json` (one report per run: recipe, loss curve), and the profile `OUT/fastwam.toml`
+//! (`fastwam::profile_toml`; L ≥ 4) unless the folder already has one.
+//!
+//! `train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]`:
+//! `--init` continues from `PREV/weights.safetensors` (same spec) and appends to
+//! `PREV/train.json`; the JSON objects override fields of `TrainConfig::shipped()` and of
+//! `FastWamSpec::shipped()`; `cuda` needs the `cuda` feature.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamSpec, TrainConfig, TrainReport};
+use wamachine_sim::TaskConfig;
+
+const USAGE: &str = "train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]
+  --init PREV: continue from PREV/weights.safetensors (the spec of PREV/config.json), appending to PREV/train.json
+  --train / --spec: JSON objects overriding fields of TrainConfig::shipped() / FastWamSpec::shipped()";
+
+fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Option<&str>, what: &str) -> Result<T> {
+    let mut v = serde_json::to_value(base)?;
+    if let Some(over) = over {
+        let over: serde_json::Value = serde_json::from_str(over).with_context(|| format!("{what}: not JSON"))?;
+        for (k, x) in over.as_object().with_context(|| format!("{what}: must be a JSON object"))? {
+            v[k] = x.clone();
+        }
+    }
+    serde_json::from_value(v).with_context(|| format!("{what}"))
+}
+
+fn read_log(dir: &std::path::Path) -> Result<Vec<TrainReport>> {
+    let path = dir.join("train.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("--init: {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("--init: {} is not a list of training reports", path.display()))
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (mut out, mut train_over, mut spec_over, mut init, mut device) =
+        (None, None, None, None::<PathBuf>, Device::Cpu);
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        if a == "--help" || a == "-h" {
+            println!("{USAGE}");
+            return Ok(());
+        }
+        let val = it.next().with_context(|| format!("{a} needs a value"))?;
+        match a.as_str() {
+            "--out" => out = Some(PathBuf::from(val)),
+            "--init" => init = Some(PathBuf::from(val)),
+            "--train" => train_over = Some(val.clone()),
+            "--spec" => spec_over = Some(val.clone()),
+            "--device" => {
+                device = match val.as_str() {
+                    "cpu" => Device::Cpu,
+                    "cuda" => Device::new_cuda(0)?,
+                    other => bail!("unknown device {other}"),
+                }
+            }
+            other => bail!("unknown argument {other} (see --help)"),
+        }
+    }
+    let out = out.context("--out DIR is required")?;
+    let task = TaskConfig::reacher();
+    let mut tc: TrainConfig = merge(TrainConfig::shipped(), train_over.as_deref(), "--train")?;
+    let (base_spec, mut log) = match &init {
+        None => (FastWamSpec::shipped(), Vec::new()),
+        Some(prev) => {
+            let file = FastWamFile::read(prev).map_err(|e| anyhow::anyhow!("--init: {e}"))?;
+            tc.init = Some(FastWamFile::weights(prev).display().to_string());
+            (file.fastwam, read_log(prev)?)
+        }
+    };
+    let spec: FastWamSpec = merge(base_spec, spec_over.as_deref(), "--spec")?;
+    std::fs::create_dir_all(&out)?;
+    let profile = out.join("fastwam.toml");
+    if !profile.exists() {
+        match profile_toml(&spec, &task) {
+            Ok(text) => std::fs::write(&profile, text)?,
+            Err(e) => eprintln!("train-fastwam: no profile written ({e})"),
+        }
+    }
+    eprintln!(
+        "train-fastwam: {} ({}), {:?}, {} CPU threads, recipe {}",
+        spec.size_label(),
+        serde_json::to_string(&spec)?,
+        device,
+        candle_core::utils::get_num_threads(),
+        serde_json::to_string(&tc)?
+    );
+    let (model, report) = train(&task, &spec, &tc, &device, |p| {
+        eprintln!(
+            "step {:>6}  loss {:.5}  video {:.5}  action {:.5}  lr {:.2e}  {:.0} s",
+            p.step, p.loss, p.video, p.action, p.lr, p.seconds
+        )
+    })?;
+    model.varmap.save(FastWamFile::weights(&out))?;
+    let file = FastWamFile { task, fastwam: spec, stats: report.stats.clone() };
+    std::fs::write(out.join("config.json"), serde_json::to_string_pretty(&file)?)?;
+    let (parameters, clips, seconds, per_step) =
+        (report.parameters, report.clips, report.seconds, report.seconds_per_step);
+    log.push(report);
+    std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&log)?)?;
+    eprintln!(
+        "train-fastwam: {parameters} parameters, {clips} clips, {seconds:.0} s ({per_step:.3} s/step) -> {}",
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! A trained Fast-WAM model folder on the road: `config.json` (the task, the size, the latent
+//! statistics) and `weights.safetensors` (official Fast-WAM key names, loaded strictly) → the
+//! Fast-WAM adapter with the block-DCT code of the two cameras side by side, the goal's one-hot
+//! context as its text ([`GoalText`]) and a profile → a [`WamPolicy`].
+//!
+//! Frames, state and actions as the tiny model's ([`crate::tiny::model`]): renders in [0, 1],
+//! the proprio in [−1, 1], velocity commands in [−1, 1] (no dataset statistics). The policy
+//! returns the whole `action_horizon` chunk; the task executes its first `task.chunk`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use candle_core::{DType, Device};
+use serde::{Deserialize, Serialize};
+use wamachine_fastwam::FastWam;
+use wamachine_policy::dct::{DctImageCode, LatentStats};
+use wamachine_policy::{FastWamAdapter, FastWamCode, FastWamEncoder, Policy, PolicyError, WamPolicy};
+use wamachine_stateful::Profile;
+
+use crate::config::TaskConfig;
+use crate::fastwam::spec::FastWamSpec;
+use crate::tiny::eval::TrainedModel;
+use crate::tiny::GoalText;
+
+/// `config.json` of a Fast-WAM model folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FastWamFile {
+    pub task: TaskConfig,
+    pub fastwam: FastWamSpec,
+    /// Standardisation of the image latents (fitted on the training frames).
+    pub stats: LatentStats,
+}
+
+impl FastWamFile {
+    pub fn read(dir: &Path) -> Result<Self, PolicyError> {
+        let path = dir.join("config.json");
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
+        let file: Self =
+            serde_json::from_str(&text).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
+        file.fastwam.validate(&file.task).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
+        Ok(file)
+    }
+
+    /// The weights file of a model folder.
+    pub fn weights(dir: &Path) -> PathBuf {
+        dir.join("weights.safetensors")
+    }
+}
+
+/// A loaded model: the Fast-WAM weights, its DCT code and its file.
+#[derive(Clone)]
+pub struct FastWamModel {
+    model: FastWam,
+    code: Arc<DctImageCode>,
+    file: FastWamFile,
+}
+
+impl FastWamModel {
+    pub fn new(model: FastWam, file: FastWamFile) -> Result<Self, PolicyError> {
+        let s = &file.fastwam;
+        let code = DctImageCode::new(s.block, s.dct_max_order, file.task.image_size, file.stats.clone())?;
+        Ok(Self { model, code: Arc::new(code), file })
+    }
+
+    /// Loads a model folder (`config.json` + `weights.safetensors`, strict official key set).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, PolicyError> {
+        let file = FastWamFile::read(dir)?;
+        let cfg = file.fastwam.fastwam_config(&file.task);
+        let weights = FastWamFile::weights(dir);
+        let model = FastWam::load(&cfg, &weights, DType::F32, device)
+            .map_err(|e| PolicyError::Usage(format!("{}: {e}", weights.display())))?;
+        Self::new(model, file)
+    }
+
+    pub fn model(&self) -> &FastWam {
+        &self.model
+    }
+
+    pub fn file(&self) -> &FastWamFile {
+        &self.file
+    }
+
+    /// The Fast-WAM adapter on the road: both cameras through the DCT code, ψ the predicted
+    /// frame at the next observation (after `task.chunk` executed actions).
+    pub fn adapter(&self) -> Result<FastWamAdapter, PolicyError> {
+        let s = self.file.task.image_size;
+        let encoder = FastWamEncoder {
+            code: FastWamCode::Dct(self.code.clone()),
+            replan_steps: self.file.task.chunk,
+            video_ratio: self.file.fastwam.frame_stride,
+        };
+        // the goal's one-hot text is keyed by the bare instruction
+        FastWamAdapter::new(self.model.clone(), [3, s, s]).with_prompt_prefix("").with_encoder(encoder)
+    }
+
+    /// The model as a policy under `profile`; `seed` is the base seed of the noise.
+    pub fn policy(&self, profile: Profile, seed: u64) -> Result<WamPolicy<FastWamAdapter>, PolicyError> {
+        let text = GoalText::new(self.model.device().clone());
+        Ok(WamPolicy::new(self.adapter()?, Box::new(text), profile, seed))
+    }
+}
+
+impl TrainedModel for FastWamModel {
+    fn task(&self) -> &TaskConfig {
+        &self.file.task
+    }
+
+    fn size_label(&self) -> String {
+        self.file.fastwam.size_label()
+    }
+
+    fn policy(&self, profile: Profile, seed: u64) -> Result<Box<dyn Policy>, PolicyError> {
+        Ok(Box::new(FastWamModel::policy(self, profile, seed)?))
+    }
+}

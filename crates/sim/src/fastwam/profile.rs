@@ -1,0 +1,126 @@
+//! The WAMachine profile of a reacher Fast-WAM model (`fastwam.toml` of its folder): the
+//! Fast-WAM-IDM profile (docs/specs/wamachine-profiles.md §3–§5, `models/fastwam.toml`) with the
+//! layer split scaled from L = 30 to the model's depth and the action remap shifted by the
+//! actions the task executes per replan.
+
+use crate::config::TaskConfig;
+use crate::fastwam::spec::FastWamSpec;
+
+/// The Fast-WAM split `q, s, e` at L = 30 (probe [2,4), middle [4,26), tail [26,30)).
+const SPLIT_AT_30: [usize; 3] = [2, 4, 26];
+
+/// The split scaled to `layers`: `round(b·L/30)` for each boundary b, then pushed apart so that
+/// `0 < q < s < e < L`. Needs L ≥ 4.
+pub fn scaled_split(layers: usize) -> Result<[usize; 4], String> {
+    if layers < 4 {
+        return Err(format!("a probe/middle/tail split needs at least 4 layers, not {layers}"));
+    }
+    let mut b = SPLIT_AT_30.map(|x| ((x * layers) as f64 / 30.0).round() as usize);
+    b[0] = b[0].max(1);
+    b[1] = b[1].max(b[0] + 1);
+    b[2] = b[2].clamp(b[1] + 1, layers - 1);
+    b[1] = b[1].min(b[2] - 1);
+    b[0] = b[0].min(b[1] - 1);
+    Ok([b[0], b[1], b[2], layers])
+}
+
+/// The profile file (`[profile]` table) of a model of `spec` on `task`.
+pub fn profile_toml(spec: &FastWamSpec, task: &TaskConfig) -> Result<String, String> {
+    spec.validate(task)?;
+    let [q, s, e, l] = scaled_split(spec.num_layers)?;
+    let pixels = task.image_size * task.image_size;
+    let (shift, horizon, stride) = (task.chunk, spec.action_horizon, spec.frame_stride);
+    Ok(format!(
+        r#"# The reacher Fast-WAM model (crates/sim/src/fastwam): its WAMachine profile ([profile], parsed by
+# `wamachine_stateful::Profile::from_file`), written by `fastwam::profile::profile_toml`.
+# The Fast-WAM-IDM profile (docs/specs/wamachine-profiles.md §3–§5, models/fastwam.toml) with the
+# layer split [2,4)/[4,26)/[26,30) of L = 30 scaled to L = {l}, and the action remap shifted by the
+# {shift} actions executed per replan (of {horizon}). Not tuned on this model.
+id = "fastwam"
+
+[profile.mechanisms]
+tr = true
+or = true
+rr = true
+
+[profile.rr]             # §3; independent execution: each branch decides on its own
+gamma_cos = 0.80
+gamma_fit = 0.60
+alpha_min = 1.0
+alpha_max = 1.25
+eps = 1e-8
+force = "natural"
+reset_on_rebind = false
+
+[profile.or]             # §5
+tau = 0.1962
+kappa_max = 3
+force = "natural"
+kappa_reset = "every_refresh"
+predicted_frame = "nearest"     # ψ: the latent frame at the next observation (step {shift} = frame {frame})
+component = [
+  # primary + wrist RGB in [−1, 1], weighted by pixel count ({side} × {side} each)
+  {{ name = "primary", weight = {pixels}.0, scale = 1.0, floor = 0.0 }},
+  {{ name = "wrist", weight = {pixels}.0, scale = 1.0, floor = 0.0 }},
+]
+
+[[profile.branch]]       # video branch first …
+name = "video"
+split = {{ q = {q}, s = {s}, e = {e}, L = {l} }}
+stages = 10
+entry_stage = 4          # b0: σ_4 ≈ 0.88235
+retain_stage = 5         # r:  σ_5 ≈ 0.83333
+steps = {{ first = 10, prefix = 2, rebound = 4, refresh = 6 }}
+rr_paths = ["first", "prefix", "refresh"]
+track = [
+  # no shift, as Fast-WAM's video; frame 0 is the observation
+  {{ name = "video", remap = true, shift = 0, scope = "1.." }},
+]
+
+[[profile.branch]]       # … then the action branch, conditioned on the prefill of the final video
+name = "action"
+split = {{ q = {q}, s = {s}, e = {e}, L = {l} }}
+stages = 10
+entry_stage = 5          # σ_5 ≈ 0.83333
+retain_stage = 5
+steps = {{ first = 10, prefix = 0, rebound = 5, refresh = 5 }}
+rr_paths = ["first", "prefix", "refresh"]
+track = [
+  # the {shift} executed actions drop off the front; the uncovered tail {tail}..{horizon} gets fresh noise
+  {{ name = "action", remap = true, shift = {shift}, scope = ".." }},
+]
+"#,
+        frame = shift / stride,
+        side = task.image_size,
+        tail = horizon - shift,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wamachine_stateful::Profile;
+
+    #[test]
+    fn the_split_scales_from_30_layers() {
+        assert_eq!(scaled_split(30).unwrap(), [2, 4, 26, 30]);
+        assert_eq!(scaled_split(15).unwrap(), [1, 2, 13, 15]);
+        assert_eq!(scaled_split(4).unwrap(), [1, 2, 3, 4]);
+        assert!(scaled_split(3).is_err());
+        for l in 4..=60 {
+            let [q, s, e, _] = scaled_split(l).unwrap();
+            assert!(0 < q && q < s && s < e && e < l, "L = {l}: {q} {s} {e}");
+        }
+    }
+
+    #[test]
+    fn the_profile_parses_and_the_shipped_file_is_generated() {
+        let task = TaskConfig::reacher();
+        let text = profile_toml(&FastWamSpec::shipped(), &task).unwrap();
+        let profile = Profile::from_model_toml(&text).unwrap();
+        let action = profile.branch("action").unwrap();
+        assert_eq!(action.track[0].shift, 8);
+        let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/fastwam-reacher/fastwam.toml");
+        assert_eq!(std::fs::read_to_string(shipped).unwrap(), text, "regenerate {shipped}");
+    }
+}

@@ -1,0 +1,183 @@
+//! The size of the reacher Fast-WAM model, its clip layout, and the Fast-WAM config they map to.
+
+use serde::{Deserialize, Serialize};
+use wamachine_fastwam::{ActionConfig, Config, SamplerConfig, Sizes, VideoConfig};
+
+use crate::config::TaskConfig;
+use crate::world::{ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS, PROPRIO_DIM};
+use wamachine_policy::dct::dct_terms;
+
+/// Architecture and layout hyper-parameters (everything else is Fast-WAM-IDM's: patch (1, 2, 2),
+/// eps 1e-6, 10 sampler steps, shift 5 in both branches).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FastWamSpec {
+    /// Side `f` of the pixel block one latent position codes: an `S×S` camera becomes an
+    /// `S/f × S/f` latent, the two cameras side by side `S/f × 2S/f`.
+    pub block: usize,
+    /// Largest `u + v` of the kept 2-D DCT frequencies of a block (2: six per colour).
+    pub dct_max_order: usize,
+    /// Blocks L of each expert (they must be equal: one joint attention per layer).
+    pub num_layers: usize,
+    /// Attention heads × head width of both experts (shared attention width A).
+    pub num_heads: usize,
+    pub head_dim: usize,
+    /// Video expert width D and FFN width.
+    pub video_dim: usize,
+    pub video_ffn_dim: usize,
+    /// Action expert width D_a and FFN width.
+    pub action_width: usize,
+    pub action_ffn_dim: usize,
+    /// Width of the sinusoidal timestep features of both experts.
+    pub freq_dim: usize,
+    /// Actions the model predicts per replan (Fast-WAM: 32).
+    pub action_horizon: usize,
+    /// Control steps between consecutive video frames (Fast-WAM: `action_video_freq_ratio` 4).
+    pub frame_stride: usize,
+}
+
+impl FastWamSpec {
+    /// The shipped size: the real depth (30 + 30 blocks) at small widths.
+    pub fn shipped() -> Self {
+        Self {
+            block: 8,
+            dct_max_order: 2,
+            num_layers: 30,
+            num_heads: 4,
+            head_dim: 24,
+            video_dim: 64,
+            video_ffn_dim: 256,
+            action_width: 48,
+            action_ffn_dim: 192,
+            freq_dim: 64,
+            action_horizon: 16,
+            frame_stride: 4,
+        }
+    }
+
+    /// A short size label, e.g. `V64-A48-L30`.
+    pub fn size_label(&self) -> String {
+        format!("V{}-A{}-L{}", self.video_dim, self.action_width, self.num_layers)
+    }
+
+    /// Latent channels: three colours × the kept DCT terms.
+    pub fn latent_channels(&self) -> usize {
+        3 * dct_terms(self.dct_max_order)
+    }
+
+    /// Latent video frames: the observation and one every `frame_stride` steps of the horizon,
+    /// `1 + horizon / stride`.
+    pub fn latent_frames(&self) -> usize {
+        1 + self.action_horizon / self.frame_stride.max(1)
+    }
+
+    /// The Fast-WAM config: video latents `[C, 1 + H_a/stride, S/f, 2S/f]`, the goal's one-hot
+    /// context tokens as the text, the 4-D proprio as the proprio token, 2-D actions.
+    pub fn fastwam_config(&self, task: &TaskConfig) -> Config {
+        let side = task.image_size / self.block.max(1);
+        let c = self.latent_channels();
+        Config {
+            video: VideoConfig {
+                num_layers: self.num_layers,
+                hidden_dim: self.video_dim,
+                num_heads: self.num_heads,
+                head_dim: self.head_dim,
+                ffn_dim: self.video_ffn_dim,
+                freq_dim: self.freq_dim,
+                text_dim: CONTEXT_DIM,
+                in_dim: c,
+                out_dim: c,
+                patch_size: [1, 2, 2],
+                eps: 1e-6,
+            },
+            action: ActionConfig {
+                num_layers: self.num_layers,
+                hidden_dim: self.action_width,
+                num_heads: self.num_heads,
+                head_dim: self.head_dim,
+                ffn_dim: self.action_ffn_dim,
+                freq_dim: self.freq_dim,
+                text_dim: CONTEXT_DIM,
+                action_dim: ACTION_DIM,
+                eps: 1e-6,
+            },
+            proprio_dim: PROPRIO_DIM,
+            sampler: SamplerConfig { num_inference_steps: 10, video_shift: 5.0, action_shift: 5.0 },
+            sizes: Sizes {
+                latent_frames: self.latent_frames(),
+                latent_height: side,
+                latent_width: 2 * side,
+                action_horizon: self.action_horizon,
+                text_len: CONTEXT_TOKENS,
+            },
+        }
+    }
+
+    /// Checks the clip layout against the task (the executed `task.chunk` actions end on a
+    /// video frame and leave actions to predict), the DCT block against the image, and the
+    /// Fast-WAM config.
+    pub fn validate(&self, task: &TaskConfig) -> Result<(), String> {
+        let f = self.block;
+        if f == 0 || !task.image_size.is_multiple_of(f) || !(task.image_size / f).is_multiple_of(2) {
+            return Err(format!(
+                "block {f} must divide image_size {} into an even latent side (patch 2)",
+                task.image_size
+            ));
+        }
+        if self.dct_max_order > 2 * (f - 1) || dct_terms(self.dct_max_order) > f * f {
+            return Err(format!("dct_max_order {} does not fit an {f}×{f} block", self.dct_max_order));
+        }
+        let stride = self.frame_stride;
+        if stride == 0 || !self.action_horizon.is_multiple_of(stride) || !task.chunk.is_multiple_of(stride) {
+            return Err(format!(
+                "frame_stride {stride} must divide action_horizon {} and the executed chunk {}",
+                self.action_horizon, task.chunk
+            ));
+        }
+        if self.action_horizon < task.chunk {
+            return Err(format!(
+                "action_horizon {} is shorter than the {} actions executed per replan",
+                self.action_horizon, task.chunk
+            ));
+        }
+        self.fastwam_config(task).validate().map_err(|e| e.to_string())
+    }
+}
+
+impl Default for FastWamSpec {
+    fn default() -> Self {
+        Self::shipped()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_layout() {
+        let task = TaskConfig::reacher();
+        let spec = FastWamSpec::shipped();
+        spec.validate(&task).unwrap();
+        let cfg = spec.fastwam_config(&task);
+        // frames at steps 0, 4, 8, 12, 16 of [18 × 4 × 8] latents: 8 tokens per frame
+        assert_eq!((cfg.sizes.latent_frames, cfg.sizes.latent_height, cfg.sizes.latent_width), (5, 4, 8));
+        assert_eq!((cfg.video_tokens(), cfg.video.in_dim, cfg.sizes.action_horizon), (40, 18, 16));
+        assert_eq!((cfg.video.num_layers, cfg.action.num_layers), (30, 30));
+    }
+
+    #[test]
+    fn bad_specs_name_the_problem() {
+        let task = TaskConfig::reacher();
+        let with = |f: fn(&mut FastWamSpec)| {
+            let mut s = FastWamSpec::shipped();
+            f(&mut s);
+            s.validate(&task).unwrap_err()
+        };
+        assert!(with(|s| s.block = 5).contains("block 5"));
+        assert!(with(|s| s.frame_stride = 3).contains("frame_stride 3"));
+        assert!(with(|s| s.action_horizon = 4).contains("shorter"));
+        assert!(with(|s| s.head_dim = 16).contains("video.head_dim"));
+        assert!(with(|s| s.num_layers = 0).contains("video.num_layers"));
+    }
+}

@@ -1,0 +1,450 @@
+//! Training the reacher Fast-WAM model on expert clips (candle autograd, AdamW, EMA).
+//!
+//! Fast-WAM's flow-matching target in both branches (spec §5): `x_σ = (1 − σ)·x₀ + σ·ε`, the
+//! model predicts the velocity `v = ε − x₀` at `t = 1000·σ`, loss `‖v̂ − (ε − x₀)‖²` (mean).
+//! - video: the clip's latent video `x₀ [C, T, H, W]` with frame 0 clean (the observation, t = 0
+//!   rows, as at inference), the loss over frames ≥ 1;
+//! - action (teacher-forced IDM order): the t = 0 prefill of the *clean* latent video gives
+//!   every layer's K/V, the action expert denoises the clip's actions attending to them
+//!   (gradients reach the video expert through the cache, as in the joint training forward).
+//!
+//! Timesteps: `σ = s·u / (1 + (s − 1)·u)` with `u ~ U(0, 1)` and the train shift s = 5 (the
+//! scheduler's shifted map, drawn continuously; the spec does not record the official draw),
+//! drawn independently for the two branches. The batch is split into `sigma_groups` groups of
+//! their own σ pair (the experts take one timestep per forward).
+//! Initialisation adaLN-Zero-style: the block modulation tables, the time projections, the
+//! cross-attention outputs (ungated in Wan blocks) and both heads start at zero, so every
+//! block starts as the identity and both velocities at 0.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use wamachine_core::SplitDit;
+use wamachine_fastwam::{Config, FastWam, StepInput};
+use wamachine_policy::dct::{DctImageCode, LatentStats};
+
+use crate::config::TaskConfig;
+use crate::controller::Expert;
+use crate::fastwam::clips::{record_clips, ClipEpisode};
+use crate::fastwam::spec::FastWamSpec;
+use crate::tiny::train::TrainError;
+use crate::training::{self, lr_at, AdamPair, Ema, Init};
+use crate::world::{EpisodeSpec, Split, CONTEXT_DIM, CONTEXT_TOKENS, PROPRIO_DIM};
+
+/// Settings of a training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Demonstration episodes: train-split episodes `0..episodes`.
+    pub episodes: u64,
+    /// Episodes `0..stats_episodes` whose frames fit the latent standardisation.
+    pub stats_episodes: u64,
+    pub steps: usize,
+    pub batch: usize,
+    /// Groups of the batch with their own (σ_video, σ_action) draw; must divide `batch`.
+    pub sigma_groups: usize,
+    /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
+    pub lr: f64,
+    pub min_lr: f64,
+    pub warmup: usize,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Shift s of the training σ map.
+    pub train_shift: f64,
+    /// Weight of the action loss against the video loss.
+    pub action_weight: f64,
+    /// Seed of the initialisation, batch order, σ and ε draws.
+    pub seed: u64,
+    /// Steps between loss-curve points.
+    pub log_every: usize,
+    /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
+    pub ema_decay: f64,
+    /// Stop early (and say so in the report) once training has run this long.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_seconds: Option<f64>,
+    /// Start from these weights (a `weights.safetensors` of the same size); fresh optimizer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
+}
+
+impl TrainConfig {
+    /// The CPU recipe: 2000 episodes, batch 16.
+    pub fn shipped() -> Self {
+        Self {
+            episodes: 2000,
+            stats_episodes: 100,
+            steps: 3000,
+            batch: 16,
+            sigma_groups: 4,
+            lr: 5e-4,
+            min_lr: 2e-5,
+            warmup: 100,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            train_shift: 5.0,
+            action_weight: 1.0,
+            seed: 0,
+            log_every: 50,
+            ema_decay: 0.999,
+            max_seconds: None,
+            init: None,
+        }
+    }
+
+    fn validate(&self) -> Result<(), TrainError> {
+        if self.batch == 0 || self.steps == 0 || self.log_every == 0 || self.episodes == 0 {
+            return Err(TrainError::Invalid("episodes, batch, steps and log_every must be > 0".into()));
+        }
+        if self.sigma_groups == 0 || !self.batch.is_multiple_of(self.sigma_groups) {
+            return Err(TrainError::Invalid(format!(
+                "sigma_groups {} must be > 0 and divide batch {}",
+                self.sigma_groups, self.batch
+            )));
+        }
+        if !(self.train_shift.is_finite() && self.train_shift > 0.0) {
+            return Err(TrainError::Invalid(format!("train_shift {} must be finite and > 0", self.train_shift)));
+        }
+        Ok(())
+    }
+
+    /// `σ = s·u / (1 + (s − 1)·u)` of a uniform `u`.
+    fn sigma(&self, u: f64) -> f64 {
+        self.train_shift * u / (1.0 + (self.train_shift - 1.0) * u)
+    }
+}
+
+/// One point of the loss curve: means over the last `log_every` steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    pub step: usize,
+    /// `video + action_weight·action`.
+    pub loss: f64,
+    pub video: f64,
+    pub action: f64,
+    pub lr: f64,
+    pub seconds: f64,
+}
+
+/// What a run produced besides the weights.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub task: TaskConfig,
+    pub fastwam: FastWamSpec,
+    pub train: TrainConfig,
+    pub parameters: usize,
+    pub clips: usize,
+    pub demo_success_rate: f64,
+    /// The image-latent standardisation fitted on the demonstration frames.
+    pub stats: LatentStats,
+    pub curve: Vec<LossPoint>,
+    /// Steps actually run (fewer than `train.steps` only when `max_seconds` stopped it).
+    pub steps_done: usize,
+    pub seconds: f64,
+    /// Mean seconds per step after the first (the first includes the lazy allocations).
+    pub seconds_per_step: f64,
+    pub threads: usize,
+    pub device: String,
+}
+
+/// The initial value of a Fast-WAM parameter (module docs): norms 1 (affine-norm biases 0),
+/// adaLN-Zero zeros, other biases 0, matrices `N(0, 2/(fan_in + fan_out))`.
+fn init_rule(name: &str, dims: &[usize]) -> Init {
+    let zero = name.ends_with(".modulation")
+        || name.contains("time_projection.")
+        || name.contains("cross_attn.o.")
+        || name.contains(".head.");
+    if name.contains("norm") && name.ends_with(".weight") {
+        Init::Ones
+    } else if zero || dims.len() < 2 {
+        Init::Zeros
+    } else {
+        let (fan_out, fan_in) = (dims[0], dims[1..].iter().product::<usize>());
+        Init::Normal { std: (2.0 / (fan_in + fan_out) as f64).sqrt() }
+    }
+}
+
+/// A batch of clips: video latents `[B, C, T, H, W]`, text `[B, M, Dc]`, proprio `[B, P]`,
+/// actions `[B, S_a, A]`.
+pub struct ClipBatch {
+    pub video: Tensor,
+    pub text: Tensor,
+    pub proprio: Tensor,
+    pub actions: Tensor,
+}
+
+impl ClipBatch {
+    /// Samples `range` of the batch.
+    fn narrow(&self, start: usize, len: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            video: self.video.narrow(0, start, len)?,
+            text: self.text.narrow(0, start, len)?,
+            proprio: self.proprio.narrow(0, start, len)?,
+            actions: self.actions.narrow(0, start, len)?,
+        })
+    }
+}
+
+/// The mean losses of a batch.
+pub struct Losses {
+    pub video: Tensor,
+    pub action: Tensor,
+}
+
+/// A trainable model: the real [`FastWam`] built from a `VarMap` (official key names
+/// `mot.mixtures.{video,action}.…`, `proprio_encoder.…`).
+pub struct Trainable {
+    pub varmap: VarMap,
+    pub model: FastWam,
+}
+
+impl Trainable {
+    pub fn new(cfg: &Config, device: &Device, seed: u64) -> candle_core::Result<Self> {
+        let varmap = VarMap::new();
+        let model = FastWam::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        training::initialize(&varmap, seed, init_rule)?;
+        Ok(Self { varmap, model })
+    }
+
+    pub fn parameters(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// The flow-matching losses (module docs) of `batch` at one `(σ_video, σ_action)`, noise
+    /// `eps_video` like the video (its frame 0 unused) and `eps_action` like the actions.
+    pub fn losses(
+        &self,
+        batch: &ClipBatch,
+        sigma: (f64, f64),
+        eps_video: &Tensor,
+        eps_action: &Tensor,
+    ) -> candle_core::Result<Losses> {
+        let x0 = &batch.video;
+        let (_, _, t, h, w) = x0.dims5()?;
+        let context = self.model.context(&batch.text, &batch.proprio)?;
+        let video_cond = self.model.video_condition(&context, (t, h, w))?;
+        // x_σ with the clean observation as frame 0
+        let noisy = ((x0 * (1.0 - sigma.0))? + (eps_video * sigma.0)?)?;
+        let noisy = Tensor::cat(&[&x0.narrow(2, 0, 1)?, &noisy.narrow(2, 1, t - 1)?], 2)?;
+        let v = self.model.video().forward(&StepInput { latent: noisy, t: 1000.0 * sigma.0 }, &video_cond)?;
+        let target = (eps_video - x0)?;
+        let video = (v - target)?.narrow(2, 1, t - 1)?.sqr()?.mean_all()?;
+        // teacher-forced IDM: the actions attend to the prefill of the clean video
+        let prefill = self.model.prefill(x0, &video_cond)?;
+        let action_cond = self.model.action_condition(&context, prefill)?;
+        let a0 = &batch.actions;
+        let noisy = ((a0 * (1.0 - sigma.1))? + (eps_action * sigma.1)?)?;
+        let v = self.model.action().forward(&StepInput { latent: noisy, t: 1000.0 * sigma.1 }, &action_cond)?;
+        let action = (v - (eps_action - a0)?)?.sqr()?.mean_all()?;
+        Ok(Losses { video, action })
+    }
+}
+
+/// A recorded episode as training data: every recorded frame's latent `[C, H, 2W]` (the two
+/// cameras side by side), its proprio, and the episode's actions.
+struct EpisodeData {
+    latents: Vec<f32>,
+    proprio: Vec<[f32; PROPRIO_DIM]>,
+    actions: Vec<[f32; 2]>,
+    context: Vec<f32>,
+    stride: usize,
+}
+
+impl EpisodeData {
+    fn new(code: &DctImageCode, ep: &ClipEpisode) -> Self {
+        let latents =
+            ep.observations.iter().flat_map(|o| code.encode_row(&[&o.image.to_image(), &o.wrist.to_image()])).collect();
+        Self {
+            latents,
+            proprio: ep.observations.iter().map(|o| o.proprio).collect(),
+            actions: ep.actions.clone(),
+            context: ep.spec.goal.context_tokens(),
+            stride: ep.stride,
+        }
+    }
+}
+
+/// Records the demonstration clips of `episodes` and fits the latent statistics on the frames
+/// of the first `stats_episodes`.
+fn demonstrations(
+    task: &TaskConfig,
+    spec: &FastWamSpec,
+    tc: &TrainConfig,
+) -> Result<(DctImageCode, Vec<EpisodeData>, Vec<(usize, usize)>, f64), TrainError> {
+    let record = |i: u64| {
+        record_clips(
+            task,
+            spec.action_horizon,
+            spec.frame_stride,
+            EpisodeSpec::of(Split::Train, i),
+            &mut Expert::default(),
+        )
+    };
+    let mut images = Vec::new();
+    for i in 0..tc.stats_episodes.clamp(1, tc.episodes) {
+        for o in record(i)?.observations {
+            images.extend([o.image.to_image(), o.wrist.to_image()]);
+        }
+    }
+    let stats = LatentStats::fit(spec.block, spec.dct_max_order, task.image_size, &images);
+    drop(images);
+    let code = DctImageCode::new(spec.block, spec.dct_max_order, task.image_size, stats)
+        .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    let (mut data, mut clips, mut successes) = (Vec::new(), Vec::new(), 0usize);
+    for i in 0..tc.episodes {
+        let ep = record(i)?;
+        successes += usize::from(ep.outcome.success);
+        clips.extend(ep.starts.iter().map(|&s| (data.len(), s)));
+        data.push(EpisodeData::new(&code, &ep));
+    }
+    Ok((code, data, clips, successes as f64 / tc.episodes as f64))
+}
+
+/// The batch of clips `picks` (episode, start step).
+fn clip_batch(
+    data: &[EpisodeData],
+    picks: &[(usize, usize)],
+    cfg: &Config,
+    device: &Device,
+) -> candle_core::Result<ClipBatch> {
+    let s = &cfg.sizes;
+    let (c, t, hw) = (cfg.video.in_dim, s.latent_frames, s.latent_height * s.latent_width);
+    let horizon = s.action_horizon;
+    let (mut video, mut text, mut proprio, mut actions) = (Vec::new(), Vec::new(), Vec::new(), Vec::<f32>::new());
+    for &(e, start) in picks {
+        let ep = &data[e];
+        let first = start / ep.stride;
+        // [T, C, H·W] frames → [C, T, H·W]
+        for k in 0..c {
+            for f in first..first + t {
+                let at = (f * c + k) * hw;
+                video.extend_from_slice(&ep.latents[at..at + hw]);
+            }
+        }
+        text.extend_from_slice(&ep.context);
+        proprio.extend_from_slice(&ep.proprio[first]);
+        actions.extend(ep.actions[start..start + horizon].iter().flatten());
+    }
+    let b = picks.len();
+    Ok(ClipBatch {
+        video: Tensor::from_vec(video, (b, c, t, s.latent_height, s.latent_width), device)?,
+        text: Tensor::from_vec(text, (b, CONTEXT_TOKENS, CONTEXT_DIM), device)?,
+        proprio: Tensor::from_vec(proprio, (b, PROPRIO_DIM), device)?,
+        actions: Tensor::from_vec(actions, (b, horizon, cfg.action.action_dim), device)?,
+    })
+}
+
+/// Trains a model (from `tc.init` or the initialisation); `progress` sees every loss-curve
+/// point as it is made.
+pub fn train(
+    task: &TaskConfig,
+    spec: &FastWamSpec,
+    tc: &TrainConfig,
+    device: &Device,
+    mut progress: impl FnMut(&LossPoint),
+) -> Result<(Trainable, TrainReport), TrainError> {
+    spec.validate(task).map_err(TrainError::Invalid)?;
+    tc.validate()?;
+    let started = Instant::now();
+    let cfg = spec.fastwam_config(task);
+    let (code, data, clips, demo_success_rate) = demonstrations(task, spec, tc)?;
+    if clips.is_empty() {
+        return Err(TrainError::Invalid("no demonstration clips".into()));
+    }
+    let mut model = Trainable::new(&cfg, device, tc.seed)?;
+    if let Some(path) = &tc.init {
+        model.varmap.load(path)?;
+    }
+    let mut opt = AdamPair::new(&model.varmap, tc.lr, tc.weight_decay)?;
+    let mut ema = Ema::new(&model.varmap, tc.ema_decay)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xfa57_0001);
+    let (mut curve, mut steps_done) = (Vec::new(), 0);
+    let (mut acc_video, mut acc_action, mut acc_n) = (0f64, 0f64, 0usize);
+    let mut after_first = None;
+    let group = tc.batch / tc.sigma_groups;
+    let normal = |rng: &mut ChaCha8Rng, n: usize, shape: &[usize]| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        Tensor::from_vec(v, shape, device)
+    };
+    for step in 0..tc.steps {
+        let lr = lr_at(tc.lr, tc.min_lr, tc.warmup, tc.steps, step);
+        let t_data = Instant::now();
+        let picks: Vec<(usize, usize)> = (0..tc.batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
+        let batch = clip_batch(&data, &picks, &cfg, device)?;
+        let t_fwd = Instant::now();
+        let (mut video, mut action) = (Vec::new(), Vec::new());
+        for g in 0..tc.sigma_groups {
+            let part = batch.narrow(g * group, group)?;
+            let sigma = (tc.sigma(rng.random::<f64>()), tc.sigma(rng.random::<f64>()));
+            let eps_video = normal(&mut rng, part.video.elem_count(), part.video.dims())?;
+            let eps_action = normal(&mut rng, part.actions.elem_count(), part.actions.dims())?;
+            let l = model.losses(&part, sigma, &eps_video, &eps_action)?;
+            video.push(l.video);
+            action.push(l.action);
+        }
+        let video = Tensor::stack(&video, 0)?.mean_all()?;
+        let action = Tensor::stack(&action, 0)?.mean_all()?;
+        let loss = (&video + (&action * tc.action_weight)?)?;
+        let t_opt = Instant::now();
+        opt.step(&loss, lr, tc.grad_clip)?;
+        ema.update(step)?;
+        steps_done = step + 1;
+        if step == 0 {
+            after_first = Some(Instant::now());
+        }
+        if std::env::var_os("TRAIN_PROFILE").is_some() {
+            eprintln!(
+                "profile: data {:.3} s, forward {:.3} s, backward + optimizer {:.3} s",
+                (t_fwd - t_data).as_secs_f64(),
+                (t_opt - t_fwd).as_secs_f64(),
+                t_opt.elapsed().as_secs_f64()
+            );
+        }
+        acc_video += video.to_scalar::<f32>()? as f64;
+        acc_action += action.to_scalar::<f32>()? as f64;
+        acc_n += 1;
+        if (step + 1) % tc.log_every == 0 || step + 1 == tc.steps {
+            let (v, a) = (acc_video / acc_n as f64, acc_action / acc_n as f64);
+            let point = LossPoint {
+                step: step + 1,
+                loss: v + tc.action_weight * a,
+                video: v,
+                action: a,
+                lr,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            progress(&point);
+            curve.push(point);
+            (acc_video, acc_action, acc_n) = (0.0, 0.0, 0);
+        }
+        if tc.max_seconds.is_some_and(|m| started.elapsed().as_secs_f64() >= m) {
+            break;
+        }
+    }
+    ema.store()?;
+    let seconds_per_step = match after_first {
+        Some(t) if steps_done > 1 => t.elapsed().as_secs_f64() / (steps_done - 1) as f64,
+        _ => started.elapsed().as_secs_f64(),
+    };
+    let report = TrainReport {
+        task: task.clone(),
+        fastwam: spec.clone(),
+        train: tc.clone(),
+        parameters: model.parameters(),
+        clips: clips.len(),
+        demo_success_rate,
+        stats: code.stats().clone(),
+        curve,
+        steps_done,
+        seconds: started.elapsed().as_secs_f64(),
+        seconds_per_step,
+        threads: candle_core::utils::get_num_threads(),
+        device: wamachine_core::device::name(device),
+    };
+    Ok((model, report))
+}

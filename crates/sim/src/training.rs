@@ -1,0 +1,156 @@
+//! The optimisation pieces every trainer of the task shares (candle autograd): the learning-rate
+//! schedule, the weight initialisation by rule, AdamW with and without weight decay, global
+//! gradient-norm clipping and the exponential moving average of the weights.
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// The learning rate at `step` of `steps`: linear warm-up to `lr` over `warmup` steps, then a
+/// cosine decay to `min_lr`: `lr_min + ½(lr − lr_min)(1 + cos(π·p))`, p the fraction after warm-up.
+pub fn lr_at(lr: f64, min_lr: f64, warmup: usize, steps: usize, step: usize) -> f64 {
+    if step < warmup {
+        return lr * (step + 1) as f64 / warmup as f64;
+    }
+    let span = steps.saturating_sub(warmup).max(1) as f64;
+    let p = ((step - warmup) as f64 / span).min(1.0);
+    min_lr + 0.5 * (lr - min_lr) * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// The starting value of one variable.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Init {
+    Ones,
+    Zeros,
+    /// `N(0, std²)` per element.
+    Normal {
+        std: f64,
+    },
+}
+
+/// Sets every variable of `varmap` by `rule(name, dims)`, visiting the names in sorted order
+/// (the draws depend only on `seed` and the key set).
+pub fn initialize(varmap: &VarMap, seed: u64, rule: impl Fn(&str, &[usize]) -> Init) -> candle_core::Result<()> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let n = var.elem_count();
+        let values: Vec<f32> = match rule(name, &dims) {
+            Init::Ones => vec![1.0; n],
+            Init::Zeros => vec![0.0; n],
+            Init::Normal { std } => (0..n).map(|_| (std * rng.sample::<f64, _>(StandardNormal)) as f32).collect(),
+        };
+        var.set(&Tensor::from_vec(values, dims, var.device())?)?;
+    }
+    Ok(())
+}
+
+/// AdamW (β = 0.9, 0.99; ε = 1e-8) over every variable: weight decay on the matrices (rank ≥ 2),
+/// none on vectors (biases, norm weights, modulation tables of rank 1).
+pub struct AdamPair {
+    decay: AdamW,
+    plain: AdamW,
+    vars: Vec<Var>,
+}
+
+impl AdamPair {
+    pub fn new(varmap: &VarMap, lr: f64, weight_decay: f64) -> candle_core::Result<Self> {
+        let vars = varmap.all_vars();
+        let (decay, plain): (Vec<Var>, Vec<Var>) = vars.iter().cloned().partition(|v| v.rank() >= 2);
+        let params = |wd| ParamsAdamW { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay: wd };
+        Ok(Self { decay: AdamW::new(decay, params(weight_decay))?, plain: AdamW::new(plain, params(0.0))?, vars })
+    }
+
+    /// One update from the gradients of `loss`, clipped to global norm `grad_clip` (0: off), at
+    /// learning rate `lr`; returns the norm before clipping.
+    pub fn step(&mut self, loss: &Tensor, lr: f64, grad_clip: f64) -> candle_core::Result<f64> {
+        let mut grads = loss.backward()?;
+        let norm = clip(&mut grads, &self.vars, grad_clip)?;
+        self.decay.set_learning_rate(lr);
+        self.plain.set_learning_rate(lr);
+        self.decay.step(&grads)?;
+        self.plain.step(&grads)?;
+        Ok(norm)
+    }
+}
+
+/// Global-norm gradient clipping: `g ← g · min(1, max_norm / ‖g‖)`; returns `‖g‖` before clipping.
+pub fn clip(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> candle_core::Result<f64> {
+    let mut sq = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = sq.sqrt();
+    if max_norm > 0.0 && norm > max_norm {
+        let scale = max_norm / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// Exponential moving average of every variable, `w̄ ← d·w̄ + (1 − d)·w` with the warm-up
+/// `d = min(decay, (1 + n)/(10 + n))` at step n; `decay = 0` turns it off.
+pub struct Ema {
+    decay: f64,
+    vars: Vec<(Var, Tensor)>,
+}
+
+impl Ema {
+    pub fn new(varmap: &VarMap, decay: f64) -> candle_core::Result<Self> {
+        let data = varmap.data().lock().expect("varmap lock");
+        let vars = data
+            .values()
+            .map(|v| Ok((v.clone(), v.as_tensor().detach().copy()?)))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self { decay, vars })
+    }
+
+    pub fn update(&mut self, step: usize) -> candle_core::Result<()> {
+        if self.decay <= 0.0 {
+            return Ok(());
+        }
+        let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
+        for (var, avg) in &mut self.vars {
+            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the averages into the variables (the model then holds the EMA weights).
+    pub fn store(&self) -> candle_core::Result<()> {
+        if self.decay <= 0.0 {
+            return Ok(());
+        }
+        for (var, avg) in &self.vars {
+            var.set(avg)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warm_up_then_cosine() {
+        assert_eq!(lr_at(1.0, 0.1, 4, 14, 0), 0.25);
+        assert_eq!(lr_at(1.0, 0.1, 4, 14, 3), 1.0);
+        assert!((lr_at(1.0, 0.1, 4, 14, 4) - 1.0).abs() < 1e-12);
+        assert!((lr_at(1.0, 0.1, 4, 14, 9) - 0.55).abs() < 1e-12);
+        assert!((lr_at(1.0, 0.1, 4, 14, 14) - 0.1).abs() < 1e-12);
+    }
+}
