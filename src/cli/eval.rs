@@ -15,7 +15,8 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context, Result};
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
-use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult};
+use wamachine_sim::fastwam::FastWamModel;
+use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult, TrainedModel};
 use wamachine_sim::tiny::TinyModel;
 use wamachine_sim::{EpisodeSpec, OpenLoop, PolicyController, RandomController, Split};
 use wamachine_stateful::{Mode, Profile};
@@ -49,8 +50,35 @@ impl SplitArg {
     }
 }
 
+/// The trained model's architecture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ModelArg {
+    /// The tiny Cosmos-architecture model (`models/tiny`, profile `tiny.toml`).
+    Cosmos,
+    /// The reacher Fast-WAM-IDM (a `train-fastwam` folder, profile `fastwam.toml`).
+    Fastwam,
+}
+
+impl ModelArg {
+    /// Loads the folder, with the name of its profile file and its report id / size.
+    fn load(
+        &self,
+        dir: &Path,
+        device: &candle_core::Device,
+    ) -> Result<(Box<dyn TrainedModel>, &'static str, &'static str)> {
+        let err = |e: wamachine_policy::PolicyError| anyhow!("{e}");
+        Ok(match self {
+            ModelArg::Cosmos => (Box::new(TinyModel::load(dir, device).map_err(err)?), "tiny.toml", "cosmos"),
+            ModelArg::Fastwam => (Box::new(FastWamModel::load(dir, device).map_err(err)?), "fastwam.toml", "fastwam"),
+        })
+    }
+}
+
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
+    /// The model's architecture (`fastwam` needs `--model-dir`).
+    #[arg(long, value_enum, default_value = "cosmos")]
+    pub model: ModelArg,
     /// Closed-loop episodes per mode (the same seeds in every mode).
     #[arg(long, default_value_t = 200)]
     pub episodes: u64,
@@ -116,18 +144,23 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes must be at least 1");
     }
-    let dir = args.model_dir.clone().unwrap_or_else(default_model_dir);
-    let model = TinyModel::load(&dir, &device)
-        .map_err(|e| anyhow!("{e}"))
-        .with_context(|| format!("loading the tiny model from {}", dir.display()))?;
-    let profile_path = args.profile.clone().unwrap_or_else(|| dir.join("tiny.toml"));
+    let dir = match (&args.model_dir, args.model) {
+        (Some(dir), _) => dir.clone(),
+        (None, ModelArg::Cosmos) => default_model_dir(),
+        (None, ModelArg::Fastwam) => anyhow::bail!("--model fastwam needs --model-dir (a train-fastwam folder)"),
+    };
+    let (model, profile_file, model_id) = args
+        .model
+        .load(&dir, &device)
+        .with_context(|| format!("loading the {:?} model from {}", args.model, dir.display()))?;
+    let profile_path = args.profile.clone().unwrap_or_else(|| dir.join(profile_file));
     let mut profile =
         Profile::from_file(&profile_path).with_context(|| format!("profile {}", profile_path.display()))?;
     for set in &args.sets {
         profile.apply_override(set).with_context(|| format!("profile override `{set}`"))?;
     }
-    let file = model.file().clone();
-    let label = file.tiny.size_label();
+    let task = model.task().clone();
+    let label = model.size_label();
     println!(
         "wamachine eval: the trained tiny Cosmos-architecture model ({label}, {}) on the moving-target reacher",
         dir.display()
@@ -161,7 +194,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     for (k, &mode) in modes.iter().enumerate() {
         let mut done = 0u64;
         bar.set_message(mode.key().to_string());
-        let r = evaluate_mode(&model, &profile, mode, &opts, |_| {
+        let r = evaluate_mode(model.as_ref(), &profile, mode, &opts, |_| {
             done += 1;
             bar.set_position(k as u64 * args.episodes + done);
         })
@@ -201,8 +234,8 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     if args.baselines {
         let specs = EpisodeSpec::range(opts.split, opts.first, opts.episodes);
         let mut native = model.policy(profile.clone().with_mode(Mode::Native), args.seed)?;
-        let open = wamachine_sim::evaluate(&file.task, &specs, &mut OpenLoop::new(PolicyController::new(&mut native)))?;
-        let random = wamachine_sim::evaluate(&file.task, &specs, &mut RandomController::default())?;
+        let open = wamachine_sim::evaluate(&task, &specs, &mut OpenLoop::new(PolicyController::new(native.as_mut())))?;
+        let random = wamachine_sim::evaluate(&task, &specs, &mut RandomController::default())?;
         for e in [&open, &random] {
             println!(
                 "  baseline {:<26} success {:>6} ({}/{})",
@@ -218,7 +251,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
         }
     }
 
-    let mut out = report::bench_json("cosmos", "tiny-trained", &device, "f32", &runs);
+    let mut out = report::bench_json(model_id, "tiny-trained", &device, "f32", &runs);
     let obj = out.as_object_mut().expect("an object");
     obj.insert("split".into(), json!(args.split.as_str()));
     obj.insert("first_episode".into(), json!(args.first));

@@ -106,6 +106,14 @@ impl Linear {
         Ok(Self { weight: rows(&self.weight)?, bias: self.bias.as_ref().map(rows).transpose()? })
     }
 
+    /// Whether the weights are trainable parts (`Var`s), read at every forward.
+    pub fn is_trainable(&self) -> bool {
+        match &self.weight {
+            Combined::Once(t) => t.is_variable(),
+            Combined::PerUse(..) => true,
+        }
+    }
+
     /// The compute dtype (of the weight).
     pub fn dtype(&self) -> DType {
         self.weight.part().dtype()

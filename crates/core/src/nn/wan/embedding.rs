@@ -88,15 +88,20 @@ impl TimeEmbedding {
         })
     }
 
-    /// The conditioning of the timesteps `ts` (0..1000 scale), one row each.
+    /// The conditioning of the timesteps `ts` (0..1000 scale), one row each; kept per `ts`
+    /// unless the weights are trainable (then every call sees their current values).
     pub fn forward(&self, ts: &[f64]) -> Result<TimeCond> {
-        self.rows.get_or_compute(ts, || {
+        let compute = || {
             let t = Tensor::new(ts, self.time_projection.device())?;
             let sin = timestep_sinusoid(&t, self.freq_dim / 2, 10000.0, DType::F64)?;
             let e = self.time_embedding.forward(&sin)?;
             let m = self.time_projection.forward(&e.silu()?)?.to_dtype(DType::F32)?.reshape((ts.len(), 6, self.dim))?;
             Ok(TimeCond { e: e.to_dtype(DType::F32)?, m })
-        })
+        };
+        if self.time_projection.is_trainable() {
+            return compute();
+        }
+        self.rows.get_or_compute(ts, compute)
     }
 }
 

@@ -1,0 +1,140 @@
+//! The reacher Fast-WAM model end to end at a shallow depth: training lowers both losses, a
+//! saved folder loads strictly with the same outputs, the folder runs closed-loop episodes on
+//! the road in native and stateful modes, and bad input is refused with a clear error.
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use wamachine_core::SplitDit;
+use wamachine_fastwam::StepInput;
+use wamachine_policy::run_episode;
+use wamachine_sim::fastwam::train::Trainable;
+use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
+use wamachine_sim::{SimEnv, Split, TaskConfig};
+use wamachine_stateful::{Mode, Profile, ReplanPath};
+
+fn shallow() -> FastWamSpec {
+    FastWamSpec { num_layers: 4, ..FastWamSpec::shipped() }
+}
+
+fn quick(steps: usize) -> TrainConfig {
+    TrainConfig {
+        episodes: 40,
+        stats_episodes: 10,
+        steps,
+        batch: 8,
+        sigma_groups: 2,
+        lr: 2e-3,
+        warmup: 5,
+        log_every: 10,
+        ema_decay: 0.0,
+        ..TrainConfig::shipped()
+    }
+}
+
+/// A fresh directory under the system temp dir.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wamachine-fastwam-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Trains a shallow model for `steps` and saves it as a model folder with its profile.
+fn trained_folder(name: &str, steps: usize) -> (PathBuf, Trainable, Vec<wamachine_sim::fastwam::LossPoint>) {
+    let task = TaskConfig::reacher();
+    let spec = shallow();
+    let (model, report) = train(&task, &spec, &quick(steps), &Device::Cpu, |_| ()).unwrap();
+    let dir = scratch(name);
+    model.varmap.save(FastWamFile::weights(&dir)).unwrap();
+    let file = FastWamFile { task: task.clone(), fastwam: spec.clone(), stats: report.stats.clone() };
+    std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
+    std::fs::write(dir.join("fastwam.toml"), profile_toml(&spec, &task).unwrap()).unwrap();
+    (dir, model, report.curve)
+}
+
+#[test]
+fn training_lowers_both_losses_and_the_folder_round_trips() {
+    let (dir, trained, curve) = trained_folder("roundtrip", 40);
+    let (first, last) = (&curve[0], curve.last().unwrap());
+    assert_eq!(last.step, 40);
+    assert!(last.action < 0.8 * first.action, "action loss {} → {}", first.action, last.action);
+    assert!(last.video < first.video, "video loss {} → {}", first.video, last.video);
+
+    // strict load: the same video velocity as the trained model on the same input
+    let loaded = FastWamModel::load(&dir, &Device::Cpu).unwrap();
+    let cfg = loaded.model().config().clone();
+    let s = &cfg.sizes;
+    let d = &Device::Cpu;
+    let context = Tensor::randn(0f32, 1.0, (1, s.text_len, cfg.video.text_dim), d).unwrap();
+    let proprio = Tensor::randn(0f32, 0.5, (1, cfg.proprio_dim), d).unwrap();
+    let latent =
+        Tensor::randn(0f32, 1.0, (1, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width), d).unwrap();
+    let velocity = |m: &wamachine_fastwam::FastWam| {
+        let ctx = m.context(&context, &proprio).unwrap();
+        let cond = m.video_condition(&ctx, (s.latent_frames, s.latent_height, s.latent_width)).unwrap();
+        let v = m.video().forward(&StepInput { latent: latent.clone(), t: 500.0 }, &cond).unwrap();
+        v.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let (a, b) = (velocity(&trained.model), velocity(loaded.model()));
+    assert!(a.iter().any(|v| *v != 0.0), "a trained head is not zero");
+    let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(diff < 1e-5, "the loaded model differs from the trained one by {diff}");
+
+    // a weights file of another depth is refused, naming the missing keys
+    let mut file = FastWamFile::read(&dir).unwrap();
+    file.fastwam.num_layers = 5;
+    std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
+    let err = FastWamModel::load(&dir, d).err().expect("a missing block").to_string();
+    assert!(err.contains("blocks.4"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_folder_runs_closed_loop_in_native_and_stateful_modes() {
+    let (dir, _, _) = trained_folder("road", 10);
+    let model = FastWamModel::load(&dir, &Device::Cpu).unwrap();
+    let profile = Profile::from_file(dir.join("fastwam.toml")).unwrap();
+    for mode in [Mode::Native, Mode::Stateful] {
+        let mut policy = model.policy(profile.clone().with_mode(mode), 195).unwrap();
+        let mut env = SimEnv::new(model.file().task.clone(), Split::Heldout, 0);
+        let mut chunks = Vec::new();
+        let report =
+            run_episode(&mut policy, &mut env, 0, 3, &mut |out| chunks.push(out.actions.values.clone())).unwrap();
+        assert_eq!(report.records.len(), 3, "{mode:?}");
+        // every replan hands the whole 16-action chunk to the task (which executes 8)
+        assert_eq!(chunks.len(), 3);
+        for chunk in &chunks {
+            assert_eq!(chunk.len(), 16 * 2, "{mode:?}");
+            assert!(chunk.iter().all(|v| v.is_finite()), "{mode:?}");
+        }
+        let later: Vec<ReplanPath> = report.records[1..].iter().map(|r| r.path).collect();
+        let prefixed = |p: &ReplanPath| matches!(p, ReplanPath::AcceptedPrefix | ReplanPath::RejectedPrefix);
+        match mode {
+            Mode::Native => assert!(!later.iter().any(prefixed), "{later:?}"),
+            // OR: an anticipatory prefix under ψ (the predicted frame at step 8) before every later replan
+            _ => assert!(later.iter().all(prefixed), "{later:?}"),
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_input_is_refused_with_a_clear_error() {
+    let task = TaskConfig::reacher();
+    let bad = TrainConfig { sigma_groups: 3, ..quick(1) };
+    let err = train(&task, &shallow(), &bad, &Device::Cpu, |_| ()).err().unwrap().to_string();
+    assert!(err.contains("sigma_groups 3"), "{err}");
+    let spec = FastWamSpec { head_dim: 16, ..shallow() };
+    let err = train(&task, &spec, &quick(1), &Device::Cpu, |_| ()).err().unwrap().to_string();
+    assert!(err.contains("head_dim"), "{err}");
+    assert!(profile_toml(&FastWamSpec { num_layers: 2, ..shallow() }, &task).is_err());
+
+    let dir = scratch("bad");
+    let err = FastWamModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
+    assert!(err.contains("config.json"), "{err}");
+    std::fs::write(dir.join("config.json"), r#"{"task": 1}"#).unwrap();
+    let err = FastWamModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
+    assert!(err.contains("config.json"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
