@@ -157,6 +157,13 @@ impl ActionDit {
         &self.cfg
     }
 
+    /// Training: the time rows of every sample of a batch at its own timestep `ts[b]`
+    /// (0..1000): `e_a [B, D_a]`, `m_a [B, 1, 6, D_a]` (one modulation group per sample).
+    pub fn step_per_sample(&self, ts: &[f64]) -> Result<ActionStep> {
+        let time = self.time.forward(ts)?;
+        Ok(ActionStep { e: time.embedding().clone(), m: time.projection().unsqueeze(1)? })
+    }
+
     /// The 1-D RoPE table of chunks of `horizon` actions (build it once: on a GPU it is an
     /// upload, 16 KB at full size).
     pub fn rope(&self, horizon: usize, device: &candle_core::Device) -> Result<RopeTable> {

@@ -239,6 +239,23 @@ impl VideoDit {
         Ok(VideoStep { frame_timesteps, e, m, tokens_per_frame: cond.tokens_per_frame() })
     }
 
+    /// Training: the per-frame time rows of every sample of a batch at its own timestep
+    /// `ts[b]` (frame 0 at t = 0): `e_v [B, F, D]`, `m_v [B, F, 6, D]`; no `frame_timesteps`.
+    pub fn step_per_sample(&self, ts: &[f64], cond: &VideoCondition) -> Result<VideoStep> {
+        let (b, frames, d) = (ts.len(), cond.grid.0, self.cfg.hidden_dim);
+        let time = self.time.forward(ts)?;
+        let e0 = cond.e0.unsqueeze(0)?.broadcast_as((b, 1, d))?;
+        let m0 = cond.m0.unsqueeze(0)?.broadcast_as((b, 1, 6, d))?;
+        let (e, m) = if frames == 1 {
+            (e0.contiguous()?, m0.contiguous()?)
+        } else {
+            let e = time.embedding().unsqueeze(1)?.broadcast_as((b, frames - 1, d))?;
+            let m = time.projection().unsqueeze(1)?.broadcast_as((b, frames - 1, 6, d))?;
+            (Tensor::cat(&[&e0, &e], 1)?, Tensor::cat(&[&m0, &m], 1)?)
+        };
+        Ok(VideoStep { frame_timesteps: Vec::new(), e, m, tokens_per_frame: cond.tokens_per_frame() })
+    }
+
     /// Runs blocks `layers` on `h`, pushing each block's `(k̃, v)` into `kv` when given.
     fn run_blocks(
         &self,

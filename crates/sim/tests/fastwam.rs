@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use wamachine_core::SplitDit;
 use wamachine_fastwam::StepInput;
 use wamachine_policy::run_episode;
-use wamachine_sim::fastwam::train::Trainable;
+use wamachine_sim::fastwam::train::{ClipBatch, Trainable};
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
 use wamachine_sim::{SimEnv, Split, TaskConfig};
 use wamachine_stateful::{Mode, Profile, ReplanPath};
@@ -23,7 +23,6 @@ fn quick(steps: usize) -> TrainConfig {
         stats_episodes: 10,
         steps,
         batch: 8,
-        sigma_groups: 2,
         lr: 2e-3,
         warmup: 5,
         log_every: 10,
@@ -122,9 +121,9 @@ fn the_folder_runs_closed_loop_in_native_and_stateful_modes() {
 #[test]
 fn bad_input_is_refused_with_a_clear_error() {
     let task = TaskConfig::reacher();
-    let bad = TrainConfig { sigma_groups: 3, ..quick(1) };
+    let bad = TrainConfig { train_shift: 0.0, ..quick(1) };
     let err = train(&task, &shallow(), &bad, &Device::Cpu, |_| ()).err().unwrap().to_string();
-    assert!(err.contains("sigma_groups 3"), "{err}");
+    assert!(err.contains("train_shift 0"), "{err}");
     let spec = FastWamSpec { head_dim: 16, ..shallow() };
     let err = train(&task, &spec, &quick(1), &Device::Cpu, |_| ()).err().unwrap().to_string();
     assert!(err.contains("head_dim"), "{err}");
@@ -137,4 +136,56 @@ fn bad_input_is_refused_with_a_clear_error() {
     let err = FastWamModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
     assert!(err.contains("config.json"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_training_pass_is_the_inference_forward_per_sample() {
+    // Random weights (not the adaLN-Zero identity), two samples at different σ: the merged
+    // training pass (per-sample time rows, [noisy ; clean] in one video pass) gives the losses
+    // of the inference API (one t per forward, the prefill of the clean video) sample by sample.
+    let task = TaskConfig::reacher();
+    let cfg = shallow().fastwam_config(&task);
+    let d = &Device::Cpu;
+    let t = Trainable::new(&cfg, d, 3).unwrap();
+    for (name, v) in t.varmap.data().lock().unwrap().iter() {
+        if !(name.contains("norm") && name.ends_with(".weight")) {
+            v.set(&Tensor::randn(0f32, 0.2, v.dims(), d).unwrap()).unwrap();
+        }
+    }
+    let s = &cfg.sizes;
+    let video_shape = (2, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width);
+    let batch = ClipBatch {
+        video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),
+        text: Tensor::randn(0f32, 1.0, (2, s.text_len, cfg.video.text_dim), d).unwrap(),
+        proprio: Tensor::randn(0f32, 0.5, (2, cfg.proprio_dim), d).unwrap(),
+        actions: Tensor::randn(0f32, 0.5, (2, s.action_horizon, cfg.action.action_dim), d).unwrap(),
+    };
+    let eps_video = Tensor::randn(0f32, 1.0, video_shape, d).unwrap();
+    let eps_action = Tensor::randn(0f32, 1.0, batch.actions.dims(), d).unwrap();
+    let (sv, sa) = ([0.3, 0.8], [0.6, 0.1]);
+    let merged = t.losses(&batch, &sv, &sa, &eps_video, &eps_action).unwrap();
+
+    let m = &t.model;
+    let scalar = |x: Tensor| x.to_scalar::<f32>().unwrap() as f64;
+    let (mut video, mut action) = (0.0, 0.0);
+    for i in 0..2 {
+        let one = |x: &Tensor| x.narrow(0, i, 1).unwrap();
+        let (x0, e) = (one(&batch.video), one(&eps_video));
+        let ctx = m.context(&one(&batch.text), &one(&batch.proprio)).unwrap();
+        let cond = m.video_condition(&ctx, (s.latent_frames, s.latent_height, s.latent_width)).unwrap();
+        let noisy = ((&x0 * (1.0 - sv[i])).unwrap() + (&e * sv[i]).unwrap()).unwrap();
+        let frames = s.latent_frames;
+        let noisy = Tensor::cat(&[&x0.narrow(2, 0, 1).unwrap(), &noisy.narrow(2, 1, frames - 1).unwrap()], 2).unwrap();
+        let v = m.video().forward(&StepInput { latent: noisy, t: 1000.0 * sv[i] }, &cond).unwrap();
+        let err = (v - (&e - &x0).unwrap()).unwrap().narrow(2, 1, frames - 1).unwrap();
+        video += scalar(err.sqr().unwrap().mean_all().unwrap()) / 2.0;
+        let action_cond = m.action_condition(&ctx, m.prefill(&x0, &cond).unwrap()).unwrap();
+        let (a0, ea) = (one(&batch.actions), one(&eps_action));
+        let noisy = ((&a0 * (1.0 - sa[i])).unwrap() + (&ea * sa[i]).unwrap()).unwrap();
+        let v = m.action().forward(&StepInput { latent: noisy, t: 1000.0 * sa[i] }, &action_cond).unwrap();
+        action += scalar((v - (&ea - &a0).unwrap()).unwrap().sqr().unwrap().mean_all().unwrap()) / 2.0;
+    }
+    let (mv, ma) = (scalar(merged.video), scalar(merged.action));
+    assert!((mv - video).abs() < 1e-5 * video.max(1.0), "video loss {mv} vs {video}");
+    assert!((ma - action).abs() < 1e-5 * action.max(1.0), "action loss {ma} vs {action}");
 }

@@ -10,8 +10,8 @@
 //!
 //! Timesteps: `σ = s·u / (1 + (s − 1)·u)` with `u ~ U(0, 1)` and the train shift s = 5 (the
 //! scheduler's shifted map, drawn continuously; the spec does not record the official draw),
-//! drawn independently for the two branches. The batch is split into `sigma_groups` groups of
-//! their own σ pair (the experts take one timestep per forward).
+//! drawn per sample and independently for the two branches (per-sample time rows,
+//! `step_per_sample` of both experts).
 //! Initialisation adaLN-Zero-style: the block modulation tables, the time projections, the
 //! cross-attention outputs (ungated in Wan blocks) and both heads start at zero, so every
 //! block starts as the identity and both velocities at 0.
@@ -24,8 +24,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
+use wamachine_core::nn::KvCache;
 use wamachine_core::SplitDit;
-use wamachine_fastwam::{Config, FastWam, StepInput};
+use wamachine_fastwam::{Config, FastWam, PrefillCache, StepInput};
 use wamachine_policy::dct::{DctImageCode, LatentStats};
 
 use crate::config::TaskConfig;
@@ -46,8 +47,6 @@ pub struct TrainConfig {
     pub stats_episodes: u64,
     pub steps: usize,
     pub batch: usize,
-    /// Groups of the batch with their own (σ_video, σ_action) draw; must divide `batch`.
-    pub sigma_groups: usize,
     /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
     pub lr: f64,
     pub min_lr: f64,
@@ -81,7 +80,6 @@ impl TrainConfig {
             stats_episodes: 100,
             steps: 3000,
             batch: 16,
-            sigma_groups: 4,
             lr: 5e-4,
             min_lr: 2e-5,
             warmup: 100,
@@ -100,12 +98,6 @@ impl TrainConfig {
     fn validate(&self) -> Result<(), TrainError> {
         if self.batch == 0 || self.steps == 0 || self.log_every == 0 || self.episodes == 0 {
             return Err(TrainError::Invalid("episodes, batch, steps and log_every must be > 0".into()));
-        }
-        if self.sigma_groups == 0 || !self.batch.is_multiple_of(self.sigma_groups) {
-            return Err(TrainError::Invalid(format!(
-                "sigma_groups {} must be > 0 and divide batch {}",
-                self.sigma_groups, self.batch
-            )));
         }
         if !(self.train_shift.is_finite() && self.train_shift > 0.0) {
             return Err(TrainError::Invalid(format!("train_shift {} must be finite and > 0", self.train_shift)));
@@ -178,18 +170,6 @@ pub struct ClipBatch {
     pub actions: Tensor,
 }
 
-impl ClipBatch {
-    /// Samples `range` of the batch.
-    fn narrow(&self, start: usize, len: usize) -> candle_core::Result<Self> {
-        Ok(Self {
-            video: self.video.narrow(0, start, len)?,
-            text: self.text.narrow(0, start, len)?,
-            proprio: self.proprio.narrow(0, start, len)?,
-            actions: self.actions.narrow(0, start, len)?,
-        })
-    }
-}
-
 /// The mean losses of a batch.
 pub struct Losses {
     pub video: Tensor,
@@ -215,31 +195,52 @@ impl Trainable {
         self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
     }
 
-    /// The flow-matching losses (module docs) of `batch` at one `(σ_video, σ_action)`, noise
-    /// `eps_video` like the video (its frame 0 unused) and `eps_action` like the actions.
+    /// The flow-matching losses (module docs) of `batch` at the per-sample `sigma_video` and
+    /// `sigma_action`, noise `eps_video` like the video (its frame 0 unused) and `eps_action`
+    /// like the actions. The noisy video's step and the clean video's prefill run as one video
+    /// pass over the batch `[noisy ; clean]` (per-sample time rows: t = 0 for every clean token).
     pub fn losses(
         &self,
         batch: &ClipBatch,
-        sigma: (f64, f64),
+        sigma_video: &[f64],
+        sigma_action: &[f64],
         eps_video: &Tensor,
         eps_action: &Tensor,
     ) -> candle_core::Result<Losses> {
         let x0 = &batch.video;
-        let (_, _, t, h, w) = x0.dims5()?;
+        let (b, _, t, h, w) = x0.dims5()?;
+        let (video_dit, action_dit) = (self.model.video(), self.model.action());
+        let per_sample = |sigma: &[f64], rank: usize| {
+            let mut shape = vec![1; rank];
+            shape[0] = sigma.len();
+            Tensor::from_vec(sigma.iter().map(|&s| s as f32).collect::<Vec<_>>(), shape, x0.device())
+        };
         let context = self.model.context(&batch.text, &batch.proprio)?;
-        let video_cond = self.model.video_condition(&context, (t, h, w))?;
-        // x_σ with the clean observation as frame 0
-        let noisy = ((x0 * (1.0 - sigma.0))? + (eps_video * sigma.0)?)?;
+        // x_σ with the clean observation as frame 0, then the clean video for the prefill
+        let sv = per_sample(sigma_video, 5)?;
+        let noisy = (x0.broadcast_mul(&(1.0 - &sv)?)? + eps_video.broadcast_mul(&sv)?)?;
         let noisy = Tensor::cat(&[&x0.narrow(2, 0, 1)?, &noisy.narrow(2, 1, t - 1)?], 2)?;
-        let v = self.model.video().forward(&StepInput { latent: noisy, t: 1000.0 * sigma.0 }, &video_cond)?;
-        let target = (eps_video - x0)?;
-        let video = (v - target)?.narrow(2, 1, t - 1)?.sqr()?.mean_all()?;
+        let cond = self.model.video_condition(&Tensor::cat(&[&context, &context], 0)?, (t, h, w))?;
+        let ts: Vec<f64> = sigma_video.iter().map(|s| 1000.0 * s).chain(std::iter::repeat_n(0.0, b)).collect();
+        let step = video_dit.step_per_sample(&ts, &cond)?;
+        let (hidden, _) = video_dit.embed(&StepInput { latent: Tensor::cat(&[&noisy, x0], 0)?, t: 0.0 }, &cond)?;
+        let (hidden, kv) = video_dit.blocks_with_kv(hidden, 0..video_dit.num_layers(), &step, &cond)?;
+        let v = video_dit.output(hidden, &step, &cond)?.narrow(0, 0, b)?;
+        let video = (v - (eps_video - x0)?)?.narrow(2, 1, t - 1)?.sqr()?.mean_all()?;
         // teacher-forced IDM: the actions attend to the prefill of the clean video
-        let prefill = self.model.prefill(x0, &video_cond)?;
-        let action_cond = self.model.action_condition(&context, prefill)?;
+        let prefill = kv
+            .iter()
+            .map(|l| Ok(KvCache { k: l.k.narrow(0, b, b)?, v: l.v.narrow(0, b, b)? }))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let action_cond = self.model.action_condition(&context, PrefillCache::new(prefill))?;
         let a0 = &batch.actions;
-        let noisy = ((a0 * (1.0 - sigma.1))? + (eps_action * sigma.1)?)?;
-        let v = self.model.action().forward(&StepInput { latent: noisy, t: 1000.0 * sigma.1 }, &action_cond)?;
+        let sa = per_sample(sigma_action, 3)?;
+        let noisy = (a0.broadcast_mul(&(1.0 - &sa)?)? + eps_action.broadcast_mul(&sa)?)?;
+        let ts: Vec<f64> = sigma_action.iter().map(|s| 1000.0 * s).collect();
+        let step = action_dit.step_per_sample(&ts)?;
+        let (hidden, _) = action_dit.embed(&StepInput { latent: noisy, t: 0.0 }, &action_cond)?;
+        let hidden = action_dit.blocks(hidden, 0..action_dit.num_layers(), &step, &action_cond)?;
+        let v = action_dit.output(hidden, &step, &action_cond)?;
         let action = (v - (eps_action - a0)?)?.sqr()?.mean_all()?;
         Ok(Losses { video, action })
     }
@@ -366,7 +367,6 @@ pub fn train(
     let (mut curve, mut steps_done) = (Vec::new(), 0);
     let (mut acc_video, mut acc_action, mut acc_n) = (0f64, 0f64, 0usize);
     let mut after_first = None;
-    let group = tc.batch / tc.sigma_groups;
     let normal = |rng: &mut ChaCha8Rng, n: usize, shape: &[usize]| -> candle_core::Result<Tensor> {
         let v: Vec<f32> = (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
         Tensor::from_vec(v, shape, device)
@@ -377,18 +377,11 @@ pub fn train(
         let picks: Vec<(usize, usize)> = (0..tc.batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
         let batch = clip_batch(&data, &picks, &cfg, device)?;
         let t_fwd = Instant::now();
-        let (mut video, mut action) = (Vec::new(), Vec::new());
-        for g in 0..tc.sigma_groups {
-            let part = batch.narrow(g * group, group)?;
-            let sigma = (tc.sigma(rng.random::<f64>()), tc.sigma(rng.random::<f64>()));
-            let eps_video = normal(&mut rng, part.video.elem_count(), part.video.dims())?;
-            let eps_action = normal(&mut rng, part.actions.elem_count(), part.actions.dims())?;
-            let l = model.losses(&part, sigma, &eps_video, &eps_action)?;
-            video.push(l.video);
-            action.push(l.action);
-        }
-        let video = Tensor::stack(&video, 0)?.mean_all()?;
-        let action = Tensor::stack(&action, 0)?.mean_all()?;
+        let sigma = |rng: &mut ChaCha8Rng| (0..tc.batch).map(|_| tc.sigma(rng.random::<f64>())).collect::<Vec<_>>();
+        let (sigma_video, sigma_action) = (sigma(&mut rng), sigma(&mut rng));
+        let eps_video = normal(&mut rng, batch.video.elem_count(), batch.video.dims())?;
+        let eps_action = normal(&mut rng, batch.actions.elem_count(), batch.actions.dims())?;
+        let Losses { video, action } = model.losses(&batch, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
         let loss = (&video + (&action * tc.action_weight)?)?;
         let t_opt = Instant::now();
         opt.step(&loss, lr, tc.grad_clip)?;

@@ -9,7 +9,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::{grouped, modulation_rows, ungrouped, Attention};
+use super::{grouped, modulation_rows, row_groups, ungrouped, Attention};
 use crate::nn::{gated_add, layer_norm_modulate_to, residual_add, Activation, KvCache, LayerNorm, Linear, RopeTable};
 
 /// Widths of one expert's blocks.
@@ -64,7 +64,8 @@ pub struct Modulation {
 }
 
 impl Modulation {
-    /// `M + m` for a table `M` `[6, D]` and time rows `m` `[G, 6, D]`.
+    /// `M + m` for a table `M` `[6, D]` and time rows `m` `[G, 6, D]` (shared by the batch) or
+    /// `[B, G, 6, D]` (per sample: training at one timestep per sample).
     pub fn new(table: &Tensor, t_mod: &Tensor) -> Result<Self> {
         if table.dims2()?.0 != 6 {
             candle_core::bail!("a block modulation table is [6, D], not {:?}", table.dims());
@@ -73,7 +74,7 @@ impl Modulation {
     }
 
     fn groups(&self) -> Result<usize> {
-        self.rows[0].dim(0)
+        row_groups(&self.rows[0])
     }
 
     /// `LN(h)·(1 + c) + s` of `h` `[B, S, D]`, in `dtype` (the GEMM input of the sub-layer).

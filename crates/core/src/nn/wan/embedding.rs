@@ -152,10 +152,11 @@ impl Head {
         Ok(Self { modulation, linear: Linear::new(dim, out_dim, vb.pp(linear))?, eps })
     }
 
-    /// `h [B, S, D]` (normed in f32), `e [G, D]` → `[B, S, out_dim]` in the linear's dtype.
+    /// `h [B, S, D]` (normed in f32), `e [G, D]` (or `[B, G, D]`, per sample) → `[B, S, out_dim]`
+    /// in the linear's dtype.
     pub fn forward(&self, h: &Tensor, e: &Tensor) -> Result<Tensor> {
-        let m = modulation_rows(&self.modulation, &e.unsqueeze(1)?)?;
-        let h = grouped(&h.to_dtype(DType::F32)?, e.dim(0)?)?;
+        let m = modulation_rows(&self.modulation, &e.unsqueeze(e.rank() - 1)?)?;
+        let h = grouped(&h.to_dtype(DType::F32)?, e.dim(e.rank() - 2)?)?;
         self.linear.forward(&ungrouped(&layer_norm_modulate(&h, &m[0], &m[1], self.eps)?)?)
     }
 }

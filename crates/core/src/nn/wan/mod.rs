@@ -49,8 +49,14 @@ fn ungrouped(x: &Tensor) -> Result<Tensor> {
 }
 
 /// Rows `k` of `table + t` (`table [K, D]`, `t [G, K, D]`), each `[G, 1, D]`: a modulation
-/// table's chunks for G token groups.
+/// table's chunks for G token groups; per sample for `t [B, G, K, D]` (each `[B, G, 1, D]`).
 fn modulation_rows(table: &Tensor, t: &Tensor) -> Result<Vec<Tensor>> {
     let m = t.broadcast_add(table)?;
-    (0..table.dim(0)?).map(|k| m.narrow(1, k, 1)).collect()
+    let axis = m.rank() - 2;
+    (0..table.dim(0)?).map(|k| m.narrow(axis, k, 1)).collect()
+}
+
+/// Token groups G of modulation rows `[G, 1, D]` or `[B, G, 1, D]`.
+fn row_groups(row: &Tensor) -> Result<usize> {
+    row.dim(row.rank() - 3)
 }
