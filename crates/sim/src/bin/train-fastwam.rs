@@ -27,7 +27,7 @@ fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Optio
             v[k] = x.clone();
         }
     }
-    serde_json::from_value(v).with_context(|| format!("{what}"))
+    serde_json::from_value(v).with_context(|| what.to_string())
 }
 
 fn read_log(dir: &std::path::Path) -> Result<Vec<TrainReport>> {

@@ -270,13 +270,18 @@ impl EpisodeData {
     }
 }
 
+/// The training data: the fitted image code, the episodes, every clip (episode, start step) and
+/// the demonstrator's success rate.
+struct Demonstrations {
+    code: DctImageCode,
+    episodes: Vec<EpisodeData>,
+    clips: Vec<(usize, usize)>,
+    success_rate: f64,
+}
+
 /// Records the demonstration clips of `episodes` and fits the latent statistics on the frames
 /// of the first `stats_episodes`.
-fn demonstrations(
-    task: &TaskConfig,
-    spec: &FastWamSpec,
-    tc: &TrainConfig,
-) -> Result<(DctImageCode, Vec<EpisodeData>, Vec<(usize, usize)>, f64), TrainError> {
+fn demonstrations(task: &TaskConfig, spec: &FastWamSpec, tc: &TrainConfig) -> Result<Demonstrations, TrainError> {
     let record = |i: u64| {
         record_clips(
             task,
@@ -303,7 +308,7 @@ fn demonstrations(
         clips.extend(ep.starts.iter().map(|&s| (data.len(), s)));
         data.push(EpisodeData::new(&code, &ep));
     }
-    Ok((code, data, clips, successes as f64 / tc.episodes as f64))
+    Ok(Demonstrations { code, episodes: data, clips, success_rate: successes as f64 / tc.episodes as f64 })
 }
 
 /// The batch of clips `picks` (episode, start step).
@@ -353,7 +358,8 @@ pub fn train(
     tc.validate()?;
     let started = Instant::now();
     let cfg = spec.fastwam_config(task);
-    let (code, data, clips, demo_success_rate) = demonstrations(task, spec, tc)?;
+    let Demonstrations { code, episodes: data, clips, success_rate: demo_success_rate } =
+        demonstrations(task, spec, tc)?;
     if clips.is_empty() {
         return Err(TrainError::Invalid("no demonstration clips".into()));
     }
