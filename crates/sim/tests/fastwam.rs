@@ -189,3 +189,55 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
     assert!((mv - video).abs() < 1e-5 * video.max(1.0), "video loss {mv} vs {video}");
     assert!((ma - action).abs() < 1e-5 * action.max(1.0), "action loss {ma} vs {action}");
 }
+
+#[test]
+fn backprop_matches_finite_differences() {
+    // Every parameter tensor of both experts and the proprio encoder gets the gradient of the
+    // training loss: its largest coordinate checked against central finite differences (2 + 2
+    // blocks, random weights, two samples at different σ).
+    let task = TaskConfig::reacher();
+    let cfg = FastWamSpec { num_layers: 2, ..FastWamSpec::shipped() }.fastwam_config(&task);
+    let d = &Device::Cpu;
+    let t = Trainable::new(&cfg, d, 5).unwrap();
+    let mut vars: Vec<(String, candle_core::Var)> = t.varmap.data().lock().unwrap().clone().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, v) in &vars {
+        let (base, scale) = if name.contains("norm") && name.ends_with(".weight") { (1.0, 0.3) } else { (0.0, 0.1) };
+        v.set(&(Tensor::randn(0f32, scale, v.dims(), d).unwrap() + base).unwrap()).unwrap();
+    }
+    let s = &cfg.sizes;
+    let video_shape = (2, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width);
+    let batch = ClipBatch {
+        video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),
+        text: Tensor::randn(0f32, 1.0, (2, s.text_len, cfg.video.text_dim), d).unwrap(),
+        proprio: Tensor::randn(0f32, 0.5, (2, cfg.proprio_dim), d).unwrap(),
+        actions: Tensor::randn(0f32, 0.5, (2, s.action_horizon, cfg.action.action_dim), d).unwrap(),
+    };
+    let eps_video = Tensor::randn(0f32, 1.0, video_shape, d).unwrap();
+    let eps_action = Tensor::randn(0f32, 1.0, batch.actions.dims(), d).unwrap();
+    let loss = || {
+        let l = t.losses(&batch, &[0.3, 0.8], &[0.6, 0.2], &eps_video, &eps_action).unwrap();
+        (l.video + l.action).unwrap()
+    };
+    let grads = loss().backward().unwrap();
+    // f32 resolves the O(1) loss to ~1e-7, the finite differences below to ~1e-4
+    assert!(loss().to_scalar::<f32>().unwrap() < 20.0);
+    for (name, v) in &vars {
+        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let g: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+        let (i, &gi) = g.iter().enumerate().max_by(|a, b| a.1.abs().total_cmp(&b.1.abs())).unwrap();
+        assert!(gi.abs() > 0.0, "{name}: all-zero gradient");
+        let orig: Vec<f32> = v.flatten_all().unwrap().to_vec1().unwrap();
+        let h = 1e-2f32 * orig[i].abs().max(0.3);
+        let at = |delta: f32| {
+            let mut w = orig.clone();
+            w[i] += delta;
+            v.set(&Tensor::from_vec(w, v.dims(), d).unwrap()).unwrap();
+            loss().to_dtype(candle_core::DType::F64).unwrap().to_scalar::<f64>().unwrap()
+        };
+        let fd = (at(h) - at(-h)) / (2.0 * h as f64);
+        v.set(&Tensor::from_vec(orig, v.dims(), d).unwrap()).unwrap();
+        let err = (fd - gi as f64).abs();
+        assert!(err <= 0.03 * (gi as f64).abs() + 2e-4, "{name}[{i}]: backprop {gi}, finite difference {fd}");
+    }
+}
