@@ -2,9 +2,10 @@
 # GPU machine: training runs of `train-tiny`, side by side on one card, in one `run` call (ship
 # the binaries with `carry: [".gpu", ".gpu-train"]`):
 #   TRAIN_BUDGET=560 bash .gpu/train.sh RUNS.tsv
-# RUNS.tsv: one run per line, tab-separated: name, `--tiny` JSON, `--train` JSON (without
-# `steps`), extra train-tiny arguments (e.g. `--stage 4 --init models/tiny`, or `-`); `#` lines
-# are comments. The runs share the card (a small model's step is host/launch-bound, so two or
+# RUNS.tsv: one run per line, tab-separated: name, the size JSON (`--tiny` of train-tiny, `--spec`
+# of train-fastwam), `--train` JSON (without `steps`), extra arguments (e.g. `--stage 4 --init
+# models/tiny`, or `-`), and optionally the trainer (`train-tiny`, the default, or
+# `train-fastwam`); `#` lines are comments. The runs share the card (a small model's step is host/launch-bound, so two or
 # three runs side by side cost each little):
 #   1. a 40-step smoke run of every recipe, all at once, measures each one's seconds per step
 #      with the others beside it;
@@ -12,7 +13,7 @@
 #      at most the recipe's own `max_steps` field if the TSV's JSON has one — a field of this
 #      script, removed before the JSON reaches train-tiny); the step count actually run lands in
 #      its train.json, and max_seconds stops it (the report says so) if the estimate was wrong.
-# TRAIN_TINY / TRAIN_DEVICE point it at another binary / device (a dry run on the CPU).
+# TRAIN_BIN / TRAIN_DEVICE point it at another folder of the trainers / device (a dry run on the CPU).
 # Output: $OUT/train-log.txt and $OUT/models.tar.part-* holding NAME/{weights.safetensors,config.json,
 # train.json}, NAME.log and NAME-smoke.log of every run.
 # Stage 4 of the shipped model was made by this script's one-run predecessor (an H100,
@@ -25,18 +26,20 @@ T0=$(date +%s); BUDGET="${TRAIN_BUDGET:-560}"; RUNS="${1:?usage: train.sh RUNS.t
 bash .gpu/unpack.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
 echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none); date: $(date -u +%FT%TZ)"
-B="${TRAIN_TINY:-/tmp/gpu-bin/train-tiny}"; DEVICE="${TRAIN_DEVICE:-cuda}"
+BIN="${TRAIN_BIN:-/tmp/gpu-bin}"; DEVICE="${TRAIN_DEVICE:-cuda}"
 # merge JSON_A JSON_B: B's fields over A's, without the script's own max_steps
 merge() { python3 -c "import json,sys; a=json.loads(sys.argv[1]); a.update(json.loads(sys.argv[2])); a.pop('max_steps',None); print(json.dumps(a))" "$1" "$2"; }
-names=(); tinys=(); trains=(); extras=(); smokes=()
-while IFS=$'\t' read -r name tiny train extra; do
+names=(); sizes=(); trains=(); extras=(); bins=(); smokes=()
+while IFS=$'\t' read -r name size train extra bin; do
   [[ -z "$name" || "$name" == \#* ]] && continue
-  names+=("$name"); tinys+=("$tiny"); trains+=("$train"); [ "$extra" = "-" ] && extra=""; extras+=("$extra")
+  names+=("$name"); trains+=("$train"); [ "$extra" = "-" ] && extra=""; extras+=("$extra")
+  bin="${bin:-train-tiny}"; bins+=("$BIN/$bin")
+  if [ "$bin" = train-fastwam ]; then sizes+=("--spec $size"); else sizes+=("--tiny $size"); fi
 done < "$RUNS"
 echo "== ${#names[@]} runs: ${names[*]}"
 for i in "${!names[@]}"; do
   # shellcheck disable=SC2086
-  "$B" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} --tiny "${tinys[$i]}" \
+  "${bins[$i]}" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
     --train "$(merge "${trains[$i]}" '{"steps":40,"log_every":10,"episodes":3000,"warmup":10}')" \
     > "$OUT/${names[$i]}-smoke.log" 2>&1 &
   smokes+=("$!")
@@ -58,7 +61,7 @@ PY
 ) || { echo "== $n: smoke run failed (see $n-smoke.log)"; tail -5 "$OUT/$n-smoke.log"; continue; }
   echo "== $n: ${per_step} s per step beside the others; ${left} s left -> ${steps} steps (max_seconds ${max_s})"
   # shellcheck disable=SC2086
-  "$B" --out "$OUT/$n" --device "$DEVICE" ${extras[$i]} --tiny "${tinys[$i]}" \
+  "${bins[$i]}" --out "$OUT/$n" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
     --train "$(merge "${trains[$i]}" "{\"steps\":$steps,\"max_seconds\":$max_s}")" > "$OUT/$n.log" 2>&1 &
   pids+=("$!:$n")
 done
