@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Build machine: builds the CUDA binaries (release, target-cuda, CUDA 13.0 toolchain) — the
-# `wamachine` CLI, the `gpu_profile` bench and the tiny model's `train-tiny` — and the
+# `wamachine` CLI, the `gpu_profile` bench and the reacher models' trainers `train-tiny` and `train-fastwam` — and the
 # driver-call interposer, and packs them into .gpu/ with run.sh and train.sh for the GPU machine. Run from the repo root: bash benches/gpu/build.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -19,12 +19,12 @@ export LIBRARY_PATH="$CUDNN/lib:$LIBRARY_PATH"
 nice cargo build --release --features cuda --bin wamachine --bench gpu_profile
 # the sim crate's own `cuda` feature: candle's CUDA backend only (training needs backward, which
 # the shared crates' fused kernels do not have)
-nice cargo build --release -p wamachine-sim --features cuda --bin train-tiny
+nice cargo build --release -p wamachine-sim --features cuda --bin train-tiny --bin train-fastwam
 bin=$(ls -t "$CARGO_TARGET_DIR"/release/deps/gpu_profile-* | grep -v '\.d$' | head -1)
 rm -rf /tmp/wam-pack && mkdir -p /tmp/wam-pack
 cp "$bin" /tmp/wam-pack/gpu_profile
 cp "$CARGO_TARGET_DIR/release/wamachine" /tmp/wam-pack/wamachine
-cp "$CARGO_TARGET_DIR/release/train-tiny" /tmp/wam-pack/train-tiny
+cp "$CARGO_TARGET_DIR/release/train-tiny" "$CARGO_TARGET_DIR/release/train-fastwam" /tmp/wam-pack/
 gcc -O2 -Wall -shared -fPIC -o /tmp/wam-pack/libcopycount.so benches/gpu/copycount.c -ldl
 # the kernel profiler (CUPTI injection library) and CUPTI itself, from NVIDIA's pinned PyPI wheel
 # (CUDA 13.0, the toolkit's version): the GPU machine's toolkit may not carry CUPTI
@@ -40,12 +40,12 @@ cp "$CUPTI/lib/libcupti.so.13" /tmp/wam-pack/
 # xz, not pack-gpu.sh's gzip: two CUDA binaries gzipped (30 MB) + the tracked tree (41 MB, most of
 # it tests/golden) exceed what a `run` call carries (64 MiB); xz halves the binaries. unpack.sh
 # decompresses with python3's lzma (present on the GPU machine; xz may not be).
-# train-tiny goes to .gpu-train/ (carry it only for train.sh): with it, .gpu/ and the tracked tree
+# the trainers go to .gpu-train/ (carry it only for train.sh): with it, .gpu/ and the tracked tree
 # no longer fit one call's 64 MiB
 rm -rf .gpu .gpu-train && mkdir -p .gpu .gpu-train
 for d in /.gpu/ /.gpu-train/; do grep -qxF "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
 for f in /tmp/wam-pack/*; do
-  dst=.gpu; [ "$(basename "$f")" = train-tiny ] && dst=.gpu-train
+  dst=.gpu; case "$(basename "$f")" in train-*) dst=.gpu-train ;; esac
   xz -T2 -6 -c "$f" > "$dst/$(basename "$f").xz"
 done
 cat > .gpu/unpack.sh <<'UNPACK'
@@ -65,7 +65,7 @@ for d in (here, os.path.join(here, "..", ".gpu-train")):
 PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
-cp benches/gpu/run.sh benches/gpu/train.sh benches/gpu/kprof.py .gpu/
+cp benches/gpu/run.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv benches/gpu/kprof.py .gpu/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
 du -sh .gpu .gpu-train
