@@ -1,5 +1,6 @@
-//! `wamachine eval`: closed-loop episodes of the tiny *trained* Cosmos-architecture model
-//! (`models/tiny/`, crates/sim) on the moving-target reacher, on the road (the task's rendered
+//! `wamachine eval`: closed-loop episodes of a *trained* reacher model — the Cosmos-architecture
+//! `models/tiny/` (default) or a Fast-WAM-IDM folder (`--model fastwam`; crates/sim) — on the
+//! moving-target reacher, on the road (the task's rendered
 //! frames and proprio → the policy → actions), per mode (native, stateful, ablations) on the
 //! same episode seeds and noise: success rate, the profile §6 metrics and the
 //! stateful-vs-native action RMSE.
@@ -7,7 +8,10 @@
 //! The JSON is the bench report shape (CONVENTIONS "Names") with `success_rate` in every mode,
 //! plus `split`, `first_episode`, `episodes` and `seed` beside it; `--baselines` adds the
 //! model's open-loop replay (native, fed the frozen-world belief after the first observation)
-//! and the random controller on the same seeds under `baselines`.
+//! and the random controller on the same seeds under `baselines`. Beside `modes`: `gates`, the RR
+//! and OR gate evidence per mode (deciles; RR per path and stage), and `paired_vs_native`, each
+//! non-native mode's 2 × 2 success table against native on the same episodes (won, lost,
+//! McNemar's exact p, the success ratio with its 95 % interval).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -181,7 +185,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     let task = model.task().clone();
     let label = model.size_label();
     println!(
-        "wamachine eval: the trained tiny Cosmos-architecture model ({label}, {}) on the moving-target reacher",
+        "wamachine eval: the trained {model_id} reacher model ({label}, {}) on the moving-target reacher",
         dir.display()
     );
     println!(
@@ -287,14 +291,16 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
     obj.insert("episodes".into(), json!(args.episodes));
     obj.insert("seed".into(), json!(args.seed));
     obj.insert("weights".into(), json!(dir.display().to_string()));
-    let modes = obj.get_mut("modes").and_then(Value::as_object_mut).expect("the modes object");
-    for r in &results {
-        let Some(entry) = modes.get_mut(&r.mode).and_then(Value::as_object_mut) else { continue };
-        entry.insert("gates".into(), r.gates.summary());
-        if let Some(t) = native.filter(|_| r.mode != "native").and_then(|n| paired(n, r)) {
-            entry.insert("paired_vs_native".into(), paired_json(&t));
-        }
-    }
+    // beside `modes` (whose entries keep exactly the bench fields): the gate evidence per mode
+    // and each mode's paired comparison with native
+    let gates: Map<String, Value> = results.iter().map(|r| (r.mode.clone(), r.gates.summary())).collect();
+    let paired_vs_native: Map<String, Value> = results
+        .iter()
+        .filter(|r| r.mode != "native")
+        .filter_map(|r| Some((r.mode.clone(), paired_json(&paired(native?, r)?))))
+        .collect();
+    obj.insert("gates".into(), Value::Object(gates));
+    obj.insert("paired_vs_native".into(), Value::Object(paired_vs_native));
     if !baselines.is_empty() {
         obj.insert("baselines".into(), Value::Object(baselines));
     }
