@@ -1,6 +1,7 @@
 //! The optimisation pieces every trainer of the task shares (candle autograd): the learning-rate
 //! schedule, the weight initialisation by rule, AdamW with and without weight decay, global
-//! gradient-norm clipping and the exponential moving average of the weights.
+//! gradient-norm clipping, the exponential moving average of the weights, and a recipe's
+//! fields overridden from JSON (the trainers' `--train` and size flags).
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
@@ -141,6 +142,25 @@ impl Ema {
     }
 }
 
+/// `base` with the fields of the JSON object `over` in place of its own (`None`: `base` as it
+/// is); `T`'s deserializer refuses unknown fields and wrong types. `what` names the override
+/// in the error.
+pub fn with_json_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: T,
+    over: Option<&str>,
+    what: &str,
+) -> Result<T, String> {
+    let mut fields = serde_json::to_value(base).map_err(|e| format!("{what}: {e}"))?;
+    if let Some(over) = over {
+        let over: serde_json::Value = serde_json::from_str(over).map_err(|e| format!("{what}: not JSON: {e}"))?;
+        let over = over.as_object().ok_or_else(|| format!("{what}: must be a JSON object"))?;
+        for (k, x) in over {
+            fields[k] = x.clone();
+        }
+    }
+    serde_json::from_value(fields).map_err(|e| format!("{what}: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +172,23 @@ mod tests {
         assert!((lr_at(1.0, 0.1, 4, 14, 4) - 1.0).abs() < 1e-12);
         assert!((lr_at(1.0, 0.1, 4, 14, 9) - 0.55).abs() < 1e-12);
         assert!((lr_at(1.0, 0.1, 4, 14, 14) - 0.1).abs() < 1e-12);
+    }
+
+    #[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Recipe {
+        steps: usize,
+        lr: f64,
+    }
+
+    #[test]
+    fn json_overrides_replace_named_fields_and_refuse_bad_ones() {
+        let base = || Recipe { steps: 10, lr: 0.5 };
+        assert_eq!(with_json_overrides(base(), None, "--train"), Ok(base()));
+        assert_eq!(with_json_overrides(base(), Some(r#"{"steps": 3}"#), "--train"), Ok(Recipe { steps: 3, lr: 0.5 }));
+        for bad in [r#"{"step": 3}"#, r#"{"steps": "3"}"#, "[1]", "{"] {
+            let e = with_json_overrides(base(), Some(bad), "--train").unwrap_err();
+            assert!(e.starts_with("--train: "), "{bad}: {e}");
+        }
     }
 }

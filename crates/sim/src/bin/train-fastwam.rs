@@ -10,25 +10,15 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use candle_core::Device;
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamSpec, TrainConfig, TrainReport};
+use wamachine_sim::training::with_json_overrides;
 use wamachine_sim::TaskConfig;
 
 const USAGE: &str = "train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]
   --init PREV: continue from PREV/weights.safetensors (the spec of PREV/config.json), appending to PREV/train.json
   --train / --spec: JSON objects overriding fields of TrainConfig::shipped() / FastWamSpec::shipped()";
-
-fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Option<&str>, what: &str) -> Result<T> {
-    let mut v = serde_json::to_value(base)?;
-    if let Some(over) = over {
-        let over: serde_json::Value = serde_json::from_str(over).with_context(|| format!("{what}: not JSON"))?;
-        for (k, x) in over.as_object().with_context(|| format!("{what}: must be a JSON object"))? {
-            v[k] = x.clone();
-        }
-    }
-    serde_json::from_value(v).with_context(|| what.to_string())
-}
 
 fn read_log(dir: &std::path::Path) -> Result<Vec<TrainReport>> {
     let path = dir.join("train.json");
@@ -64,16 +54,17 @@ fn main() -> Result<()> {
     }
     let out = out.context("--out DIR is required")?;
     let task = TaskConfig::reacher();
-    let mut tc: TrainConfig = merge(TrainConfig::shipped(), train_over.as_deref(), "--train")?;
+    let mut tc: TrainConfig =
+        with_json_overrides(TrainConfig::shipped(), train_over.as_deref(), "--train").map_err(|e| anyhow!(e))?;
     let (base_spec, mut log) = match &init {
         None => (FastWamSpec::shipped(), Vec::new()),
         Some(prev) => {
-            let file = FastWamFile::read(prev).map_err(|e| anyhow::anyhow!("--init: {e}"))?;
+            let file = FastWamFile::read(prev).map_err(|e| anyhow!("--init: {e}"))?;
             tc.init = Some(FastWamFile::weights(prev).display().to_string());
             (file.fastwam, read_log(prev)?)
         }
     };
-    let spec: FastWamSpec = merge(base_spec, spec_over.as_deref(), "--spec")?;
+    let spec: FastWamSpec = with_json_overrides(base_spec, spec_over.as_deref(), "--spec").map_err(|e| anyhow!(e))?;
     std::fs::create_dir_all(&out)?;
     let profile = out.join("fastwam.toml");
     if !profile.exists() {

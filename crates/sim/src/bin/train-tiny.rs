@@ -14,23 +14,13 @@ use anyhow::{anyhow, bail, Context, Result};
 use candle_core::Device;
 use wamachine_sim::tiny::ModelFile;
 use wamachine_sim::tiny::{read_train_log, train, TinySpec, TrainConfig, SHIPPED_STAGES};
+use wamachine_sim::training::with_json_overrides;
 use wamachine_sim::TaskConfig;
 
 const USAGE: &str = "train-tiny --out DIR [--stage K --init PREV] [--train JSON] [--tiny JSON] [--device cpu|cuda]
   --stage K:  stage K of the shipped recipe (1 = from the initialisation, the default)
   --init PREV: the previous stage's output directory (its weights and train.json), for K > 1
   --train / --tiny: JSON objects overriding fields of the stage's recipe / TinySpec::shipped()";
-
-fn merge<T: serde::Serialize + serde::de::DeserializeOwned>(base: T, over: Option<&str>) -> Result<T> {
-    let mut v = serde_json::to_value(base)?;
-    if let Some(over) = over {
-        let over: serde_json::Value = serde_json::from_str(over).context("override is not JSON")?;
-        for (k, x) in over.as_object().context("override must be a JSON object")? {
-            v[k] = x.clone();
-        }
-    }
-    Ok(serde_json::from_value(v)?)
-}
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -69,11 +59,12 @@ fn main() -> Result<()> {
         (Some(_), _) => bail!("--init is for stages after the first"),
     };
     let task = TaskConfig::reacher();
-    let mut tc: TrainConfig = merge(recipe, train_over.as_deref())?;
+    let mut tc: TrainConfig = with_json_overrides(recipe, train_over.as_deref(), "--train").map_err(|e| anyhow!(e))?;
     if let Some(prev) = &init {
         tc.init = Some(ModelFile::weights(prev).display().to_string());
     }
-    let tiny: TinySpec = merge(TinySpec::shipped(), tiny_over.as_deref())?;
+    let tiny: TinySpec =
+        with_json_overrides(TinySpec::shipped(), tiny_over.as_deref(), "--tiny").map_err(|e| anyhow!(e))?;
     std::fs::create_dir_all(&out)?;
     eprintln!(
         "train-tiny: stage {stage}, {:?}, {} CPU threads, recipe {}",
