@@ -243,6 +243,36 @@ pub struct EpisodeOutcome {
     pub final_distance: f64,
 }
 
+/// The controller's chunk for `obs` at the world's current step; its error and an empty chunk
+/// are reported with the controller's name and the step.
+pub(crate) fn next_chunk<P: Controller + ?Sized>(
+    policy: &mut P,
+    obs: &TaskObservation,
+    world: &World,
+) -> Result<Vec<Action>, SimError> {
+    let step = world.step_index();
+    let chunk =
+        policy.act(obs, world).map_err(|source| SimError::Controller { controller: policy.name(), step, source })?;
+    if chunk.is_empty() {
+        return Err(SimError::EmptyChunk { controller: policy.name(), step });
+    }
+    Ok(chunk)
+}
+
+/// `next_chunk`'s chunk at exactly `len` actions: cut, or a short one padded with its last
+/// action (the world executes what a demonstration records).
+pub(crate) fn full_chunk<P: Controller + ?Sized>(
+    policy: &mut P,
+    obs: &TaskObservation,
+    world: &World,
+    len: usize,
+) -> Result<Vec<Action>, SimError> {
+    let mut chunk = next_chunk(policy, obs, world)?;
+    let last = *chunk.last().expect("next_chunk refuses empty chunks");
+    chunk.resize(len, last);
+    Ok(chunk)
+}
+
 /// Runs one closed-loop episode: observe, query the policy for a chunk, execute it (stopping
 /// at success or the step limit), repeat.
 pub fn rollout<P: Controller + ?Sized>(
@@ -254,15 +284,7 @@ pub fn rollout<P: Controller + ?Sized>(
     policy.reset(&spec);
     let mut replans = 0;
     while !world.done() {
-        let obs = world.observe();
-        let chunk = policy.act(&obs, &world).map_err(|source| SimError::Controller {
-            controller: policy.name(),
-            step: world.step_index(),
-            source,
-        })?;
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk { controller: policy.name(), step: world.step_index() });
-        }
+        let chunk = next_chunk(policy, &world.observe(), &world)?;
         replans += 1;
         for &a in chunk.iter().take(cfg.chunk) {
             if world.step(a).done {

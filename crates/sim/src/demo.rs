@@ -3,7 +3,7 @@
 //! (future image, future proprio) and the value of that future state.
 
 use crate::config::TaskConfig;
-use crate::controller::{Controller, EpisodeOutcome, SimError};
+use crate::controller::{full_chunk, Controller, EpisodeOutcome, SimError};
 use crate::world::{Action, EpisodeSpec, TaskObservation, World};
 
 /// One training sample: what the policy saw, what it did for a whole chunk, and what followed.
@@ -53,17 +53,7 @@ pub fn demonstrate<P: Controller + ?Sized>(
     while !world.done() {
         let obs = world.observe();
         let step = world.step_index();
-        let mut chunk = policy.act(&obs, &world).map_err(|source| SimError::Controller {
-            controller: policy.name(),
-            step,
-            source,
-        })?;
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk { controller: policy.name(), step });
-        }
-        // A short chunk is padded with its last action (the world executes what it records).
-        let last = *chunk.last().expect("non-empty");
-        chunk.resize(cfg.chunk, last);
+        let chunk = full_chunk(policy, &obs, &world, cfg.chunk)?;
         for &a in &chunk {
             world.step(a);
         }

@@ -153,15 +153,7 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
         }
     }
     let s = &cfg.sizes;
-    let video_shape = (2, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width);
-    let batch = ClipBatch {
-        video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),
-        text: Tensor::randn(0f32, 1.0, (2, s.text_len, cfg.video.text_dim), d).unwrap(),
-        proprio: Tensor::randn(0f32, 0.5, (2, cfg.proprio_dim), d).unwrap(),
-        actions: Tensor::randn(0f32, 0.5, (2, s.action_horizon, cfg.action.action_dim), d).unwrap(),
-    };
-    let eps_video = Tensor::randn(0f32, 1.0, video_shape, d).unwrap();
-    let eps_action = Tensor::randn(0f32, 1.0, batch.actions.dims(), d).unwrap();
+    let (batch, eps_video, eps_action) = random_batch(&cfg, d);
     let (sv, sa) = ([0.3, 0.8], [0.6, 0.1]);
     let merged = t.losses(&batch, &sv, &sa, &eps_video, &eps_action).unwrap();
 
@@ -205,16 +197,7 @@ fn backprop_matches_finite_differences() {
         let (base, scale) = if name.contains("norm") && name.ends_with(".weight") { (1.0, 0.3) } else { (0.0, 0.1) };
         v.set(&(Tensor::randn(0f32, scale, v.dims(), d).unwrap() + base).unwrap()).unwrap();
     }
-    let s = &cfg.sizes;
-    let video_shape = (2, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width);
-    let batch = ClipBatch {
-        video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),
-        text: Tensor::randn(0f32, 1.0, (2, s.text_len, cfg.video.text_dim), d).unwrap(),
-        proprio: Tensor::randn(0f32, 0.5, (2, cfg.proprio_dim), d).unwrap(),
-        actions: Tensor::randn(0f32, 0.5, (2, s.action_horizon, cfg.action.action_dim), d).unwrap(),
-    };
-    let eps_video = Tensor::randn(0f32, 1.0, video_shape, d).unwrap();
-    let eps_action = Tensor::randn(0f32, 1.0, batch.actions.dims(), d).unwrap();
+    let (batch, eps_video, eps_action) = random_batch(&cfg, d);
     let loss = || {
         let l = t.losses(&batch, &[0.3, 0.8], &[0.6, 0.2], &eps_video, &eps_action).unwrap();
         (l.video + l.action).unwrap()
@@ -240,4 +223,19 @@ fn backprop_matches_finite_differences() {
         let err = (fd - gi as f64).abs();
         assert!(err <= 0.03 * (gi as f64).abs() + 2e-4, "{name}[{i}]: backprop {gi}, finite difference {fd}");
     }
+}
+
+/// Two random clips of `cfg`'s sizes and their noise: (batch, ε of the video, ε of the actions).
+fn random_batch(cfg: &wamachine_fastwam::Config, d: &Device) -> (ClipBatch, Tensor, Tensor) {
+    let s = &cfg.sizes;
+    let video_shape = (2, cfg.video.in_dim, s.latent_frames, s.latent_height, s.latent_width);
+    let batch = ClipBatch {
+        video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),
+        text: Tensor::randn(0f32, 1.0, (2, s.text_len, cfg.video.text_dim), d).unwrap(),
+        proprio: Tensor::randn(0f32, 0.5, (2, cfg.proprio_dim), d).unwrap(),
+        actions: Tensor::randn(0f32, 0.5, (2, s.action_horizon, cfg.action.action_dim), d).unwrap(),
+    };
+    let eps_video = Tensor::randn(0f32, 1.0, video_shape, d).unwrap();
+    let eps_action = Tensor::randn(0f32, 1.0, batch.actions.dims(), d).unwrap();
+    (batch, eps_video, eps_action)
 }

@@ -9,7 +9,7 @@
 //! is complete.
 
 use crate::config::TaskConfig;
-use crate::controller::{Controller, EpisodeOutcome, SimError};
+use crate::controller::{full_chunk, Controller, EpisodeOutcome, SimError};
 use crate::world::{Action, EpisodeSpec, TaskObservation, World};
 
 /// One recorded episode: the observations every `stride` steps and every action.
@@ -66,20 +66,10 @@ pub fn record_clips<P: Controller + ?Sized>(
     while outcome.is_none() || world.step_index() < starts.last().map_or(0, |s| s + horizon) {
         let step = world.step_index();
         let obs = world.observe();
-        let mut chunk = policy.act(&obs, &world).map_err(|source| SimError::Controller {
-            controller: policy.name(),
-            step,
-            source,
-        })?;
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk { controller: policy.name(), step });
-        }
+        let chunk = full_chunk(policy, &obs, &world, task.chunk)?;
         if outcome.is_none() {
             starts.push(step);
         }
-        // A short chunk is padded with its last action (the world executes what it records).
-        let last = *chunk.last().expect("non-empty");
-        chunk.resize(task.chunk, last);
         for (k, &a) in chunk.iter().enumerate() {
             if k % stride == 0 {
                 observations.push(if k == 0 { obs.clone() } else { world.observe() });
