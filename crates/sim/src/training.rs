@@ -7,8 +7,8 @@
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use candle_core::{Device, Tensor, Var};
+use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -56,92 +56,161 @@ pub fn initialize(varmap: &VarMap, seed: u64, rule: impl Fn(&str, &[usize]) -> I
     Ok(())
 }
 
-/// AdamW (β = 0.9, 0.99; ε = 1e-8) over every variable: weight decay on the matrices (rank ≥ 2),
-/// none on vectors (biases, norm weights, modulation tables of rank 1).
-pub struct AdamPair {
-    decay: AdamW,
-    plain: AdamW,
+/// Variables seen as one flat vector `[Σ nᵢ]` (in the order given): an update of all of them is
+/// a few large kernels, not a dozen small ones per variable.
+pub struct Flat {
     vars: Vec<Var>,
 }
 
-impl AdamPair {
+impl Flat {
+    pub fn new(vars: Vec<Var>) -> Self {
+        Self { vars }
+    }
+
+    pub fn len(&self) -> usize {
+        self.vars.iter().map(|v| v.elem_count()).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.vars.is_empty()
+    }
+
+    /// The variables' values, flattened and concatenated (one variable's: a view of its storage).
+    pub fn values(&self) -> candle_core::Result<Tensor> {
+        self.concat(|v| Ok(v.as_tensor().detach()))
+    }
+
+    /// The variables' gradients in `grads`, a variable without one as zeros.
+    pub fn gradients(&self, grads: &GradStore) -> candle_core::Result<Tensor> {
+        self.concat(|v| match grads.get(v.as_tensor()) {
+            Some(g) => Ok(g.clone()),
+            None => v.as_tensor().zeros_like(),
+        })
+    }
+
+    fn concat(&self, part: impl Fn(&Var) -> candle_core::Result<Tensor>) -> candle_core::Result<Tensor> {
+        let parts = self.vars.iter().map(|v| part(v)?.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?;
+        Tensor::cat(&parts, 0)
+    }
+
+    /// Writes `flat` `[Σ nᵢ]` into the variables.
+    pub fn store(&self, flat: &Tensor) -> candle_core::Result<()> {
+        let mut offset = 0;
+        for v in &self.vars {
+            let n = v.elem_count();
+            v.set(&flat.narrow(0, offset, n)?.reshape(v.shape())?)?;
+            offset += n;
+        }
+        Ok(())
+    }
+}
+
+/// AdamW (β = 0.9, 0.99; ε = 1e-8) over flat groups of variables, weight decay on the matrices
+/// (rank ≥ 2) and none on the vectors (biases, norm weights, modulation tables of rank 1); with
+/// bias corrections `m̂ = m/(1 − β₁ᵗ)`, `v̂ = v/(1 − β₂ᵗ)`:
+/// `θ ← θ·(1 − lr·λ) − lr·m̂/(√v̂ + ε)`, candle_nn's `AdamW` op for op. A variable without a
+/// gradient takes a zero one.
+pub struct FlatAdamW {
+    groups: Vec<AdamGroup>,
+    step_t: i32,
+}
+
+struct AdamGroup {
+    flat: Flat,
+    weight_decay: f64,
+    m: Tensor,
+    v: Tensor,
+}
+
+impl FlatAdamW {
+    const BETA1: f64 = 0.9;
+    const BETA2: f64 = 0.99;
+    const EPS: f64 = 1e-8;
+
     /// The optimizer of `vars`.
-    pub fn new(vars: Vec<Var>, lr: f64, weight_decay: f64) -> candle_core::Result<Self> {
-        let (decay, plain): (Vec<Var>, Vec<Var>) = vars.iter().cloned().partition(|v| v.rank() >= 2);
-        let params = |wd| ParamsAdamW { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay: wd };
-        Ok(Self { decay: AdamW::new(decay, params(weight_decay))?, plain: AdamW::new(plain, params(0.0))?, vars })
+    pub fn new(vars: Vec<Var>, weight_decay: f64) -> candle_core::Result<Self> {
+        let (matrices, vectors): (Vec<Var>, Vec<Var>) = vars.into_iter().partition(|v| v.rank() >= 2);
+        let groups = [(matrices, weight_decay), (vectors, 0.0)]
+            .into_iter()
+            .filter(|(vars, _)| !vars.is_empty())
+            .map(|(vars, weight_decay)| {
+                let device = vars[0].device().clone();
+                let flat = Flat::new(vars);
+                let zeros = Tensor::zeros(flat.len(), candle_core::DType::F32, &device)?;
+                Ok(AdamGroup { flat, weight_decay, m: zeros.clone(), v: zeros })
+            })
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self { groups, step_t: 0 })
     }
 
-    /// One update from the gradients of `loss`, clipped to global norm `grad_clip` (0: off), at
-    /// learning rate `lr`; returns the norm before clipping.
-    pub fn step(&mut self, loss: &Tensor, lr: f64, grad_clip: f64) -> candle_core::Result<f64> {
-        let mut grads = loss.backward()?;
-        let norm = clip(&mut grads, &self.vars, grad_clip)?;
-        self.decay.set_learning_rate(lr);
-        self.plain.set_learning_rate(lr);
-        self.decay.step(&grads)?;
-        self.plain.step(&grads)?;
-        Ok(norm)
+    /// The flat groups, in the order [`FlatAdamW::step`] returns their weights.
+    pub fn groups(&self) -> impl Iterator<Item = &Flat> {
+        self.groups.iter().map(|g| &g.flat)
+    }
+
+    /// One update from `grads`, clipped to the global norm `grad_clip` (0: off:
+    /// `g ← g · min(1, grad_clip / ‖g‖)`), at learning rate `lr`. Returns the norm before
+    /// clipping and each group's new weights (flat).
+    pub fn step(&mut self, grads: &GradStore, lr: f64, grad_clip: f64) -> candle_core::Result<(f64, Vec<Tensor>)> {
+        let mut g: Vec<Tensor> =
+            self.groups.iter().map(|group| group.flat.gradients(grads)).collect::<candle_core::Result<_>>()?;
+        let squares = g.iter().map(|g| g.sqr()?.sum_all()).collect::<candle_core::Result<Vec<_>>>()?;
+        let norm = match squares.len() {
+            0 => 0.0,
+            _ => (Tensor::stack(&squares, 0)?.sum_all()?.to_scalar::<f32>()? as f64).sqrt(),
+        };
+        if grad_clip > 0.0 && norm > grad_clip {
+            g = g.iter().map(|g| g.affine(grad_clip / norm, 0.0)).collect::<candle_core::Result<_>>()?;
+        }
+        self.step_t += 1;
+        let scale_m = 1.0 / (1.0 - Self::BETA1.powi(self.step_t));
+        let scale_v = 1.0 / (1.0 - Self::BETA2.powi(self.step_t));
+        let mut weights = Vec::with_capacity(self.groups.len());
+        for (group, g) in self.groups.iter_mut().zip(&g) {
+            let m = ((&group.m * Self::BETA1)? + (g * (1.0 - Self::BETA1))?)?;
+            let v = ((&group.v * Self::BETA2)? + (g.sqr()? * (1.0 - Self::BETA2))?)?;
+            let adjusted = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + Self::EPS)?)?;
+            let theta = ((group.flat.values()? * (1.0 - lr * group.weight_decay))? - (adjusted * lr)?)?;
+            group.flat.store(&theta)?;
+            (group.m, group.v) = (m, v);
+            weights.push(theta);
+        }
+        Ok((norm, weights))
     }
 }
 
-/// Global-norm gradient clipping: `g ← g · min(1, max_norm / ‖g‖)`; returns `‖g‖` before clipping.
-pub fn clip(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> candle_core::Result<f64> {
-    let mut sq = 0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = sq.sqrt();
-    if max_norm > 0.0 && norm > max_norm {
-        let scale = max_norm / norm;
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
-            }
-        }
-    }
-    Ok(norm)
-}
-
-/// Exponential moving average of every variable, `w̄ ← d·w̄ + (1 − d)·w` with the warm-up
-/// `d = min(decay, (1 + n)/(10 + n))` at step n; `decay = 0` turns it off.
+/// Exponential moving average of the optimizer's weights, `w̄ ← d·w̄ + (1 − d)·w` with the
+/// warm-up `d = min(decay, (1 + n)/(10 + n))` at step n; `decay = 0` turns it off.
 pub struct Ema {
     decay: f64,
-    vars: Vec<(Var, Tensor)>,
+    averages: Vec<Tensor>,
 }
 
 impl Ema {
-    pub fn new(varmap: &VarMap, decay: f64) -> candle_core::Result<Self> {
-        let data = varmap.data().lock().expect("varmap lock");
-        let vars = data
-            .values()
-            .map(|v| Ok((v.clone(), v.as_tensor().detach().copy()?)))
-            .collect::<candle_core::Result<_>>()?;
-        Ok(Self { decay, vars })
+    pub fn new(adam: &FlatAdamW, decay: f64) -> candle_core::Result<Self> {
+        // a copy: the values of a one-variable group share that variable's storage
+        let averages = adam.groups().map(|g| g.values()?.copy()).collect::<candle_core::Result<_>>()?;
+        Ok(Self { decay, averages })
     }
 
-    pub fn update(&mut self, step: usize) -> candle_core::Result<()> {
+    /// One update from the new weights `FlatAdamW::step` returned.
+    pub fn update(&mut self, step: usize, weights: &[Tensor]) -> candle_core::Result<()> {
         if self.decay <= 0.0 {
             return Ok(());
         }
         let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
-        for (var, avg) in &mut self.vars {
-            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
+        for (avg, w) in self.averages.iter_mut().zip(weights) {
+            *avg = ((&*avg * d)? + (w * (1.0 - d))?)?;
         }
         Ok(())
     }
 
-    /// Writes the averages into the variables (the model then holds the EMA weights).
-    pub fn store(&self) -> candle_core::Result<()> {
+    /// Writes the averages into the optimizer's variables (the model then holds the EMA weights).
+    pub fn store(&self, adam: &FlatAdamW) -> candle_core::Result<()> {
         if self.decay <= 0.0 {
             return Ok(());
         }
-        for (var, avg) in &self.vars {
-            var.set(avg)?;
-        }
-        Ok(())
+        adam.groups().zip(&self.averages).try_for_each(|(g, avg)| g.store(avg))
     }
 }
 
@@ -198,7 +267,7 @@ pub struct LoopEnd {
 /// one EMA update; every `log_every` steps and at the last one a [`CurvePoint`] goes to
 /// `on_point`; the loop stops early once `max_seconds` have passed since `started`. At the end
 /// the variables hold the EMA weights. `TRAIN_PROFILE` set in the environment prints each step's
-/// seconds of `losses` and of backward + optimizer.
+/// seconds of its phases, the device's work included ([`StepProfile`]).
 pub fn optimize<const N: usize, E: From<candle_core::Error>>(
     varmap: &VarMap,
     frozen: &[&str],
@@ -207,31 +276,36 @@ pub fn optimize<const N: usize, E: From<candle_core::Error>>(
     mut losses: impl FnMut(usize) -> Result<StepLosses<N>, E>,
     mut on_point: impl FnMut(CurvePoint<N>),
 ) -> Result<LoopEnd, E> {
+    // sorted by name: the flat order, and with it every sum over the variables, is the same in
+    // every run
     let trainable: Vec<Var> = {
         let data = varmap.data().lock().expect("varmap lock");
-        data.iter().filter(|(name, _)| !frozen.contains(&name.as_str())).map(|(_, v)| v.clone()).collect()
+        let mut named: Vec<(&String, &Var)> =
+            data.iter().filter(|(name, _)| !frozen.contains(&name.as_str())).collect();
+        named.sort_by_key(|(name, _)| *name);
+        named.into_iter().map(|(_, v)| v.clone()).collect()
     };
-    let mut adam = AdamPair::new(trainable, opt.lr, opt.weight_decay)?;
-    let mut ema = Ema::new(varmap, opt.ema_decay)?;
-    let profile = std::env::var_os("TRAIN_PROFILE").is_some();
+    let mut adam = FlatAdamW::new(trainable, opt.weight_decay)?;
+    let mut ema = Ema::new(&adam, opt.ema_decay)?;
+    let mut profile = std::env::var_os("TRAIN_PROFILE").is_some().then(StepProfile::default);
     let (mut sums, mut count, mut steps_done, mut after_first) = ([0f64; N], 0usize, 0, None);
     for step in 0..opt.steps {
         let lr = lr_at(opt.lr, opt.min_lr, opt.warmup, opt.steps, step);
-        let t_losses = Instant::now();
+        let mut laps = Laps::new(profile.is_some());
         let StepLosses { loss, logged } = losses(step)?;
-        let t_opt = Instant::now();
-        adam.step(&loss, lr, opt.grad_clip)?;
-        ema.update(step)?;
+        laps.lap(loss.device())?;
+        let grads = loss.backward()?;
+        laps.lap(loss.device())?;
+        let (_, weights) = adam.step(&grads, lr, opt.grad_clip)?;
+        laps.lap(loss.device())?;
+        ema.update(step, &weights)?;
+        laps.lap(loss.device())?;
         steps_done = step + 1;
         if step == 0 {
             after_first = Some(Instant::now());
         }
-        if profile {
-            eprintln!(
-                "profile: data + forward {:.3} s, backward + optimizer {:.3} s",
-                (t_opt - t_losses).as_secs_f64(),
-                t_opt.elapsed().as_secs_f64()
-            );
+        if let Some(p) = profile.as_mut() {
+            p.report(step, &laps.seconds);
         }
         for (sum, x) in sums.iter_mut().zip(&logged) {
             *sum += x.to_scalar::<f32>()? as f64;
@@ -246,12 +320,66 @@ pub fn optimize<const N: usize, E: From<candle_core::Error>>(
             break;
         }
     }
-    ema.store()?;
+    ema.store(&adam)?;
     let seconds_per_step = match after_first {
         Some(t) if steps_done > 1 => t.elapsed().as_secs_f64() / (steps_done - 1) as f64,
         _ => started.elapsed().as_secs_f64(),
     };
     Ok(LoopEnd { steps_done, seconds_per_step })
+}
+
+/// Wall-clock laps of one step's phases; each lap waits for the device's queued work (only when
+/// profiling: the waits cost the overlap of host and device).
+struct Laps {
+    enabled: bool,
+    last: Instant,
+    seconds: Vec<f64>,
+}
+
+impl Laps {
+    fn new(enabled: bool) -> Self {
+        Self { enabled, last: Instant::now(), seconds: Vec::new() }
+    }
+
+    fn lap(&mut self, device: &Device) -> candle_core::Result<()> {
+        if self.enabled {
+            device.synchronize()?;
+            let now = Instant::now();
+            self.seconds.push((now - self.last).as_secs_f64());
+            self.last = now;
+        }
+        Ok(())
+    }
+}
+
+/// `TRAIN_PROFILE`'s log: every step's phases, and their medians over steps 2.. every 10 steps.
+#[derive(Default)]
+struct StepProfile {
+    phases: Vec<[f64; 4]>,
+}
+
+impl StepProfile {
+    const NAMES: [&'static str; 4] = ["data + forward", "backward", "clip + AdamW", "EMA"];
+
+    fn report(&mut self, step: usize, laps: &[f64]) {
+        let phases: [f64; 4] = laps.try_into().expect("four laps");
+        let line = |p: &[f64; 4]| {
+            let parts: Vec<String> = Self::NAMES.iter().zip(p).map(|(n, s)| format!("{n} {s:.4} s")).collect();
+            format!("{}; step {:.4} s", parts.join(", "), p.iter().sum::<f64>())
+        };
+        eprintln!("profile: step {step}: {}", line(&phases));
+        if step >= 1 {
+            self.phases.push(phases);
+        }
+        if !self.phases.is_empty() && self.phases.len().is_multiple_of(10) {
+            let median = std::array::from_fn(|k| {
+                let mut xs: Vec<f64> = self.phases.iter().map(|p| p[k]).collect();
+                xs.sort_by(f64::total_cmp);
+                xs[xs.len() / 2]
+            });
+            eprintln!("profile: median of {} steps: {}", self.phases.len(), line(&median));
+        }
+    }
 }
 
 /// The training log of a model folder, `DIR/train.json`: one report per run or stage, oldest
@@ -292,6 +420,77 @@ mod tests {
         assert!((lr_at(1.0, 0.1, 4, 14, 4) - 1.0).abs() < 1e-12);
         assert!((lr_at(1.0, 0.1, 4, 14, 9) - 0.55).abs() < 1e-12);
         assert!((lr_at(1.0, 0.1, 4, 14, 14) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn flat_adamw_is_candles_adamw_on_every_variable() {
+        // a matrix (decayed) and two vectors (not), three steps of fixed gradients, clipping off
+        use candle_core::{DType, Device};
+        use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+        let values = |n: usize, k: f32| (0..n).map(|i| ((i as f32 + k) * 0.37).sin()).collect::<Vec<f32>>();
+        let make = || -> Vec<Var> {
+            let shapes: [&[usize]; 3] = [&[3, 4], &[4], &[5]];
+            shapes
+                .iter()
+                .enumerate()
+                .map(|(i, &dims)| {
+                    let t = Tensor::from_vec(values(dims.iter().product(), i as f32), dims, &Device::Cpu).unwrap();
+                    Var::from_tensor(&t).unwrap()
+                })
+                .collect()
+        };
+        let (ours, theirs) = (make(), make());
+        let (lr, wd) = (0.05, 0.1);
+        let mut flat = FlatAdamW::new(ours.clone(), wd).unwrap();
+        let params = |weight_decay| ParamsAdamW { lr, beta1: 0.9, beta2: 0.99, eps: 1e-8, weight_decay };
+        let mut decayed = AdamW::new(vec![theirs[0].clone()], params(wd)).unwrap();
+        let mut plain = AdamW::new(theirs[1..].to_vec(), params(0.0)).unwrap();
+        for step in 0..3 {
+            // loss Σ w ⊙ c: the gradient of each variable is c, different per step
+            let loss = |vars: &[Var]| -> Tensor {
+                let terms: Vec<Tensor> = vars
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| {
+                        let c =
+                            Tensor::from_vec(values(v.elem_count(), (10 * step + i) as f32), v.shape(), &Device::Cpu);
+                        (v.as_tensor() * c.unwrap()).unwrap().sum_all().unwrap()
+                    })
+                    .collect();
+                Tensor::stack(&terms, 0).unwrap().sum_all().unwrap()
+            };
+            flat.step(&loss(&ours).backward().unwrap(), lr, 0.0).unwrap();
+            let grads = loss(&theirs).backward().unwrap();
+            decayed.step(&grads).unwrap();
+            plain.step(&grads).unwrap();
+        }
+        for (a, b) in ours.iter().zip(&theirs) {
+            let (a, b) = (
+                a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            );
+            assert_eq!(a, b, "bit for bit");
+        }
+        assert_eq!(ours[0].dtype(), DType::F32);
+    }
+
+    #[test]
+    fn clipping_scales_the_global_norm_and_the_ema_follows_the_weights() {
+        let w = Var::from_tensor(&Tensor::new(&[3f32, 4.0], &candle_core::Device::Cpu).unwrap()).unwrap();
+        let mut adam = FlatAdamW::new(vec![w.clone()], 0.0).unwrap();
+        let mut ema = Ema::new(&adam, 0.5).unwrap();
+        // loss ½‖w‖²: gradient w, norm 5
+        let grads = (w.as_tensor().sqr().unwrap().sum_all().unwrap() * 0.5).unwrap().backward().unwrap();
+        let (norm, weights) = adam.step(&grads, 0.1, 1.0).unwrap();
+        assert!((norm - 5.0).abs() < 1e-6, "{norm}");
+        // Adam's first step moves every coordinate by lr (the clipped gradient's sign)
+        let after = w.as_tensor().to_vec1::<f32>().unwrap();
+        assert!((after[0] - 2.9).abs() < 1e-5 && (after[1] - 3.9).abs() < 1e-5, "{after:?}");
+        ema.update(0, &weights).unwrap();
+        ema.store(&adam).unwrap();
+        // d = min(0.5, 1/10) at step 0: w̄ = 0.1·(3, 4) + 0.9·(2.9, 3.9)
+        let avg = w.as_tensor().to_vec1::<f32>().unwrap();
+        assert!((avg[0] - 2.91).abs() < 1e-5 && (avg[1] - 3.91).abs() < 1e-5, "{avg:?}");
     }
 
     #[test]
