@@ -16,6 +16,7 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use wamachine_core::SplitDit;
 use wamachine_cosmos::{Config, CosmosDit, Denoiser, NoisyLatent};
@@ -328,6 +329,39 @@ pub fn batch(codec: &DctCodec, buffers: &[&[f32]], device: &Device) -> candle_co
     Tensor::from_vec(buffers.concat(), codec.shape(buffers.len()), device)
 }
 
+/// One training batch on the host: the clean latents and text of `batch` random demonstration
+/// samples, σ per sample (log-normal, clamped) and the noise ε.
+struct HostBatch {
+    x0: Vec<f32>,
+    text: Vec<f32>,
+    sigma: Vec<f64>,
+    eps: Vec<f32>,
+}
+
+impl HostBatch {
+    /// Draws the samples, σ and ε from `rng` in that order; the samples' latents are encoded in
+    /// parallel.
+    fn draw(rng: &mut ChaCha8Rng, data: &[Compact], codec: &DctCodec, task: &TaskConfig, tc: &TrainConfig) -> Self {
+        let picks: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..data.len())).collect();
+        let encoded: Vec<(Vec<f32>, Vec<f32>)> = picks
+            .par_iter()
+            .map(|&i| {
+                let s = data[i].expand(task.image_size);
+                (training_target(codec, &s), s.observation.goal.context_tokens())
+            })
+            .collect();
+        let (x0, text): (Vec<Vec<f32>>, Vec<Vec<f32>>) = encoded.into_iter().unzip();
+        let sigma = (0..tc.batch)
+            .map(|_| {
+                let z: f64 = rng.sample(StandardNormal);
+                (tc.log_sigma_mean + tc.log_sigma_std * z).exp().clamp(tc.sigma_lo, tc.sigma_hi)
+            })
+            .collect();
+        let eps = (0..tc.batch * codec.sample_len()).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        Self { x0: x0.concat(), text: text.concat(), sigma, eps }
+    }
+}
+
 /// Trains a model from scratch; `progress` sees every loss-curve point as it is made.
 pub fn train(
     task: &TaskConfig,
@@ -364,43 +398,39 @@ pub fn train(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x7124_0001);
     let mut curve = Vec::new();
-    let n = codec.sample_len();
-    let end = training::optimize(
-        &model.varmap,
-        &[],
-        &tc.optimization(),
-        started,
-        |_| {
-            let picks: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..data.len())).collect();
-            let mut x0 = Vec::with_capacity(tc.batch * n);
-            let mut text = Vec::with_capacity(tc.batch * CONTEXT_TOKENS * CONTEXT_DIM);
-            for &i in &picks {
-                let s = data[i].expand(task.image_size);
-                x0.extend(training_target(&codec, &s));
-                text.extend(s.observation.goal.context_tokens());
+    let shape = codec.shape(tc.batch);
+    // The host prepares the next batches while the device trains on this one.
+    let (sender, batches) = std::sync::mpsc::sync_channel::<HostBatch>(2);
+    let end = std::thread::scope(|scope| {
+        scope.spawn(|| {
+            for _ in 0..tc.steps {
+                if sender.send(HostBatch::draw(&mut rng, &data, &codec, task, tc)).is_err() {
+                    break; // the loop stopped early
+                }
             }
-            let sigma: Vec<f64> = (0..tc.batch)
-                .map(|_| {
-                    let z: f64 = rng.sample(StandardNormal);
-                    (tc.log_sigma_mean + tc.log_sigma_std * z).exp().clamp(tc.sigma_lo, tc.sigma_hi)
-                })
-                .collect();
-            let eps: Vec<f32> = (0..tc.batch * n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-            let shape = codec.shape(tc.batch);
-            let x0 = Tensor::from_vec(x0, shape, device)?;
-            let text = Tensor::from_vec(text, (tc.batch, CONTEXT_TOKENS, CONTEXT_DIM), device)?;
-            let eps = Tensor::from_vec(eps, shape, device)?;
-            let (losses, action) = model.losses(&x0, &text, &sigma, &eps)?;
-            let loss = losses.mean_all()?;
-            Ok::<_, TrainError>(StepLosses { loss: loss.clone(), logged: [loss, action.mean_all()?] })
-        },
-        |p| {
-            let [loss, action_mse] = p.means;
-            let point = LossPoint { step: p.step, loss, action_mse, lr: p.lr, seconds: p.seconds };
-            progress(&point);
-            curve.push(point);
-        },
-    )?;
+        });
+        training::optimize(
+            &model.varmap,
+            &[],
+            &tc.optimization(),
+            started,
+            |_| {
+                let b = batches.recv().map_err(|_| TrainError::Invalid("the batch producer stopped".into()))?;
+                let x0 = Tensor::from_vec(b.x0, shape, device)?;
+                let text = Tensor::from_vec(b.text, (tc.batch, CONTEXT_TOKENS, CONTEXT_DIM), device)?;
+                let eps = Tensor::from_vec(b.eps, shape, device)?;
+                let (losses, action) = model.losses(&x0, &text, &b.sigma, &eps)?;
+                let loss = losses.mean_all()?;
+                Ok::<_, TrainError>(StepLosses { loss: loss.clone(), logged: [loss, action.mean_all()?] })
+            },
+            |p| {
+                let [loss, action_mse] = p.means;
+                let point = LossPoint { step: p.step, loss, action_mse, lr: p.lr, seconds: p.seconds };
+                progress(&point);
+                curve.push(point);
+            },
+        )
+    })?;
     let report = TrainReport {
         task: task.clone(),
         tiny: tiny.clone(),
