@@ -48,6 +48,10 @@ for f in /tmp/wam-pack/*; do
   dst=.gpu; case "$(basename "$f")" in train-*) dst=.gpu-train ;; esac
   xz -T2 -6 -c "$f" > "$dst/$(basename "$f").xz"
 done
+# .gpu-train/ also holds what train.sh and train-profile.sh need, so that they run with that
+# folder alone
+for f in libkernelprof.so libcupti.so.13; do xz -T2 -6 -c "/tmp/wam-pack/$f" > ".gpu-train/$f.xz"; done
+cp benches/gpu/train-profile.sh benches/gpu/kprof.py .gpu-train/
 cat > .gpu/unpack.sh <<'UNPACK'
 #!/usr/bin/env bash
 set -e
@@ -55,7 +59,7 @@ here="$(cd "$(dirname "$0")" && pwd)"; mkdir -p /tmp/gpu-bin
 python3 - "$here" <<'PY'
 import lzma, os, sys
 here = sys.argv[1]
-for d in (here, os.path.join(here, "..", ".gpu-train")):
+for d in sorted({os.path.realpath(here), os.path.realpath(os.path.join(here, "..", ".gpu-train"))}):
     for n in sorted(os.listdir(d)) if os.path.isdir(d) else []:
         if n.endswith(".xz"):
             dst = os.path.join("/tmp/gpu-bin", n[:-3])
@@ -65,7 +69,8 @@ for d in (here, os.path.join(here, "..", ".gpu-train")):
 PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
-cp benches/gpu/run.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv benches/gpu/kprof.py .gpu/
+cp benches/gpu/run.sh benches/gpu/kprof.py .gpu/
+cp .gpu/unpack.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv .gpu-train/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
 du -sh .gpu .gpu-train

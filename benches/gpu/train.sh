@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # GPU machine: training runs of the reacher trainers, side by side on one card, in one `run` call (ship
-# the binaries with `carry: [".gpu", ".gpu-train"]`):
-#   TRAIN_BUDGET=560 bash .gpu/train.sh RUNS.tsv
+# the trainers with `carry: [".gpu-train"]`, packed by build.sh):
+#   TRAIN_BUDGET=560 bash .gpu-train/train.sh .gpu-train/RUNS.tsv
 # RUNS.tsv: one run per line, tab-separated: name, the size JSON (`--tiny` of train-tiny, `--spec`
 # of train-fastwam and train-motus), `--train` JSON (without `steps`), extra arguments (e.g.
 # `--stage 4 --init models/tiny`, or `-`), and optionally the trainer (`train-tiny`, the default,
 # `train-fastwam` or `train-motus`); `#` lines are comments; TRAIN_ONLY="NAME ..." keeps only the
 # named runs. The runs share the card, which costs each of them (runs 24 and 25: time-sliced
 # contexts):
-#   1. a 40-step smoke run of every recipe, all at once, measures each one's seconds per step
+#   1. a 20-step smoke run of every recipe, all at once, measures each one's seconds per step
 #      with the others beside it (TRAIN_PROFILE: its log splits each step into data, forward and
 #      backward + optimizer);
 #   2. every run then takes the steps that fit what is left of the budget (a multiple of 100,
@@ -23,9 +23,9 @@
 set -uo pipefail
 OUT="${OUT:-/tmp/wam-out}"; mkdir -p "$OUT"
 exec > >(tee -a "$OUT/train-log.txt") 2>&1
-cd "$(dirname "$0")/.."
+here="$(cd "$(dirname "$0")" && pwd)"; cd "$here/.."
 T0=$(date +%s); BUDGET="${TRAIN_BUDGET:-560}"; RUNS="${1:?usage: train.sh RUNS.tsv}"
-bash .gpu/unpack.sh
+bash "$here/unpack.sh"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
 echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none); date: $(date -u +%FT%TZ)"
 BIN="${TRAIN_BIN:-/tmp/gpu-bin}"; DEVICE="${TRAIN_DEVICE:-cuda}"
@@ -43,7 +43,7 @@ echo "== ${#names[@]} runs: ${names[*]}"
 for i in "${!names[@]}"; do
   # shellcheck disable=SC2086
   TRAIN_PROFILE=1 "${bins[$i]}" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
-    --train "$(merge "${trains[$i]}" '{"steps":40,"log_every":10,"episodes":3000,"warmup":10}')" \
+    --train "$(merge "${trains[$i]}" '{"steps":20,"log_every":10,"episodes":3000,"warmup":10}')" \
     > "$OUT/${names[$i]}-smoke.log" 2>&1 &
   smokes+=("$!")
 done
