@@ -8,7 +8,7 @@ use candle_core::Tensor;
 use crate::error::{Result, SolverError};
 use crate::schedule::{FlowConfig, Schedule};
 use crate::state::{ensure_float, ensure_not_done, ensure_stage, History, PostStep, SolverState, StepOptions};
-use crate::Solver;
+use crate::{Prediction, Solver};
 
 /// The Fast-WAM / Motus sampler, one instance per branch (video, action). The state keeps the
 /// dtype of the latent given to `start` (float32 for the goldens, bf16 for a bf16 deployment);
@@ -55,6 +55,10 @@ impl FlowEuler {
 impl Solver for FlowEuler {
     fn schedule(&self) -> &Schedule {
         &self.schedule
+    }
+
+    fn prediction(&self) -> Prediction {
+        Prediction::FlowVelocity
     }
 
     fn start(&self, latent: &Tensor, stage: usize) -> Result<SolverState> {

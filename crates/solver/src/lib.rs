@@ -47,6 +47,7 @@
 mod error;
 mod euler;
 mod noise;
+mod prediction;
 mod res;
 mod schedule;
 mod state;
@@ -56,6 +57,7 @@ use candle_core::Tensor;
 pub use error::{Result, SolverError};
 pub use euler::FlowEuler;
 pub use noise::SeededNoise;
+pub use prediction::Prediction;
 pub use res::{FirstOrder, ResMultistep, SecondOrder};
 pub use schedule::{torch_linspace, FlowConfig, KarrasConfig, Schedule, SchedulePrecision};
 pub use state::{History, PostStep, SolverState};
@@ -65,6 +67,9 @@ pub use state::{History, PostStep, SolverState};
 pub trait Solver: Send + Sync {
     /// σ per stage (plus σ_n = 0) and the model time inputs.
     fn schedule(&self) -> &Schedule;
+
+    /// What the model output predicts and how the latent mixes sample and noise.
+    fn prediction(&self) -> Prediction;
 
     /// A state entering `stage` (0 ≤ stage < n) with no history: fresh noise `σ_stage·ε`, or a
     /// remapped latent. The post-step hook is applied to it. The latent is converted to the

@@ -10,7 +10,7 @@ use crate::schedule::{KarrasConfig, Schedule};
 use crate::state::{
     ensure_float, ensure_not_done, ensure_same_shape, ensure_stage, History, PostStep, SolverState, StepOptions,
 };
-use crate::Solver;
+use crate::{Prediction, Solver};
 
 /// Coefficients of the first-order update (no history), from σ_k to σ_{k+1}:
 /// `x_{k+1} = ((σ_k − σ_{k+1})/σ_k)·x0_k + (σ_{k+1}/σ_k)·x_k`.
@@ -101,6 +101,10 @@ impl ResMultistep {
 impl Solver for ResMultistep {
     fn schedule(&self) -> &Schedule {
         &self.schedule
+    }
+
+    fn prediction(&self) -> Prediction {
+        Prediction::X0
     }
 
     fn start(&self, latent: &Tensor, stage: usize) -> Result<SolverState> {
