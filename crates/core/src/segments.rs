@@ -50,7 +50,8 @@ impl<S: SegmentInput, C: SegmentInput> SegmentGraphs<S, C> {
         false
     }
 
-    /// `blocks(h, layers, step, cond)`, from the graph of `layers` when graphs are on.
+    /// `blocks(h, layers, step, cond)`, from the graph of `layers` when graphs are on and `h`
+    /// tracks no gradients (a replay records no autograd graph: RTC's guided steps run eagerly).
     pub fn run(
         &self,
         h: Hidden,
@@ -60,7 +61,7 @@ impl<S: SegmentInput, C: SegmentInput> SegmentGraphs<S, C> {
         blocks: impl Fn(Hidden, Range<usize>, &S, &C) -> Result<Hidden>,
     ) -> Result<Hidden> {
         #[cfg(feature = "cuda")]
-        if let Some(g) = &self.graphs {
+        if let Some(g) = self.graphs.as_ref().filter(|_| !h.iter().any(|(_, t)| t.track_op())) {
             return g.run(&h, layers, step, cond, blocks);
         }
         blocks(h, layers, step, cond)

@@ -99,6 +99,34 @@ impl Attention {
         self.attend(&q, &k, &v)
     }
 
+    /// The heads q, k, v `[B, H, N, d]` of all tokens `y` `[B, N, D]` (q and k normalised and
+    /// rotated).
+    fn self_heads(&self, y: &Tensor, rope: &RopeTable) -> Result<(Tensor, Tensor, Tensor)> {
+        let Projections::Stacked(qkv) = &self.proj else {
+            candle_core::bail!("cosmos attention: a cross-attention attends to a context")
+        };
+        let (q, k, v) = split_qkv(&qkv.forward(y)?, self.heads)?;
+        let q = norm_rope_heads(&q, self.heads, &self.q_norm.0, Some(rope))?;
+        let k = norm_rope_heads(&k, self.heads, &self.k_norm.0, Some(rope))?;
+        Ok((q, k, v))
+    }
+
+    /// Self-attention of the tokens `rows` (u32) of `y` `[B, N, D]` to all of them: the
+    /// attention output of those rows, `[B, n, D]`.
+    pub(crate) fn attend_self_rows(&self, y: &Tensor, rows: &Tensor, rope: &RopeTable) -> Result<Tensor> {
+        let (q, k, v) = self.self_heads(y, rope)?;
+        self.attend(&q.contiguous()?.index_select(rows, 2)?, &k, &v)
+    }
+
+    /// The attention probabilities of the tokens `rows` of `y` `[B, N, D]` to every token,
+    /// averaged over heads and those rows: `[B, N]` (f32).
+    pub(crate) fn attention_to(&self, y: &Tensor, rows: &Tensor, rope: &RopeTable) -> Result<Tensor> {
+        let (q, k, _) = self.self_heads(y, rope)?;
+        let q = q.contiguous()?.index_select(rows, 2)?;
+        let logits = (q * self.scale)?.matmul(&k.contiguous()?.t()?)?.to_dtype(candle_core::DType::F32)?;
+        candle_nn::ops::softmax_last_dim(&logits)?.mean(1)?.mean(1)
+    }
+
     /// Keys `RMS(c·Wkᵀ)` and values `c·Wvᵀ` of a context `[B, M, Dc]`, `[B, H, M, d]` each.
     pub(crate) fn context_kv(&self, context: &Tensor) -> Result<KvCache> {
         let (_, k, v) = self.split()?;

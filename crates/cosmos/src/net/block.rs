@@ -52,6 +52,58 @@ impl Block {
         self.forward_traced(x, modulations, text_kv, rope).map(|(h, _)| h)
     }
 
+    /// `Block_l` on the tokens `rows` (u32 on the flattened `T·Hp·Wp` axis; `frames` their
+    /// latent frames) of `x` `[B, T, Hp, Wp, D]`: the other tokens serve as keys and values
+    /// and keep their input values. The rows equal those of [`Block::forward`].
+    pub(crate) fn forward_rows(
+        &self,
+        x: &Tensor,
+        rows: &Tensor,
+        frames: &Tensor,
+        modulations: &Modulations,
+        text_kv: &KvCache,
+        rope: &RopeTable,
+    ) -> Result<Tensor> {
+        let (b, t, hp, wp, d) = x.dims5()?;
+        let n = t * hp * wp;
+        let tokens = x.reshape((b, n, d))?;
+        // the modulation rows of the computed tokens' frames, [B, n, D]
+        let per_row = |m: &Tensor| m.squeeze(3)?.squeeze(2)?.contiguous()?.index_select(frames, 1);
+
+        // spec §3.2 (self-attn): every token's keys and values, the computed rows' queries
+        let m = modulations.chunks(self.index, 0)?;
+        let y = layer_norm_modulate(x, &m[0], &m[1], EPS)?.reshape((b, n, d))?;
+        let attn = self.self_attn.attend_self_rows(&y, rows, rope)?;
+        let h = gated_add(&tokens.contiguous()?.index_select(rows, 1)?, &per_row(&m[2])?, &attn)?;
+
+        // spec §3.2 (cross-attn), (MLP): per token
+        let m = modulations.chunks(self.index, 1)?;
+        let y = layer_norm_modulate(&h, &per_row(&m[0])?, &per_row(&m[1])?, EPS)?;
+        let h = gated_add(&h, &per_row(&m[2])?, &self.cross_attn.attend_context(&y, text_kv)?)?;
+        let m = modulations.chunks(self.index, 2)?;
+        let y = layer_norm_modulate(&h, &per_row(&m[0])?, &per_row(&m[1])?, EPS)?;
+        let h = gated_add(&h, &per_row(&m[2])?, &self.mlp.forward(&y)?)?;
+
+        // the computed rows written back in place
+        let index = rows.reshape((1, (), 1))?.broadcast_as(h.dims())?.contiguous()?;
+        tokens.contiguous()?.scatter(&index, &h.to_dtype(tokens.dtype())?.contiguous()?, 1)?.reshape((b, t, hp, wp, d))
+    }
+
+    /// The self-attention the tokens `rows` of `x` pay to every token at this block's input,
+    /// averaged over heads and rows, `[B, N]`.
+    pub(crate) fn attention_to(
+        &self,
+        x: &Tensor,
+        rows: &Tensor,
+        modulations: &Modulations,
+        rope: &RopeTable,
+    ) -> Result<Tensor> {
+        let (b, t, hp, wp, d) = x.dims5()?;
+        let m = modulations.chunks(self.index, 0)?;
+        let y = layer_norm_modulate(x, &m[0], &m[1], EPS)?.reshape((b, t * hp * wp, d))?;
+        self.self_attn.attention_to(&y, rows, rope)
+    }
+
     /// The block and its intermediates.
     pub(crate) fn forward_traced(
         &self,

@@ -289,6 +289,42 @@ impl CosmosDit {
         )
     }
 
+    /// Block `l` on the tokens `rows` (u32, flattened `T·Hp·Wp` order) of the joint stream
+    /// only; the other tokens keep their input values and serve as keys and values (VLA-Cache).
+    pub fn block_rows(
+        &self,
+        l: usize,
+        h: Hidden,
+        rows: &Tensor,
+        ctx: &StepContext,
+        cond: &Condition,
+    ) -> Result<Hidden> {
+        check_layer_range(&(l..l + 1), self.blocks.len())?;
+        let x = h.into_stream(Stream::Joint)?;
+        let (_, _, hp, wp, _) = x.dims5()?;
+        // each row's latent frame ⌊(r + ½) / (Hp·Wp)⌋, on the device (the half keeps f32 rounding
+        // away from the frame boundaries)
+        let per_frame = (hp * wp) as f64;
+        let frames =
+            rows.to_dtype(DType::F32)?.affine(1.0 / per_frame, 0.5 / per_frame)?.floor()?.to_dtype(DType::U32)?;
+        let x = self.blocks[l].forward_rows(&x, rows, &frames, &ctx.modulations, &cond.text_kv[l], &cond.rope)?;
+        Ok(Hidden::single(Stream::Joint, x))
+    }
+
+    /// The self-attention the tokens `rows` pay to every token at the input of block `l`,
+    /// averaged over heads and those rows: `[N]` (f32, batch 0).
+    pub fn attention_to(
+        &self,
+        l: usize,
+        h: &Hidden,
+        rows: &Tensor,
+        ctx: &StepContext,
+        cond: &Condition,
+    ) -> Result<Tensor> {
+        check_layer_range(&(l..l + 1), self.blocks.len())?;
+        self.blocks[l].attention_to(h.get(Stream::Joint)?, rows, &ctx.modulations, &cond.rope)?.get(0)
+    }
+
     /// Block `l` with its intermediates (golden `dit.block0.*`).
     pub(crate) fn block_traced(
         &self,
@@ -372,6 +408,69 @@ impl SplitDit for CosmosDit {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
+    use crate::libero::Layout;
+    use wamachine_core::checkpoint::RandomBackend;
+
+    /// A 2-block net on a 3-frame 4 × 4 latent (2 × 2 tokens per frame) and one forward's
+    /// context.
+    fn small() -> (CosmosDit, DitInput, Condition) {
+        let d = &Device::Cpu;
+        let mut cfg = Config {
+            model_channels: 24,
+            num_heads: 2,
+            num_blocks: 2,
+            adaln_lora_dim: 4,
+            crossattn_emb_channels: 8,
+            ..Config::libero_2b()
+        };
+        cfg.layout = Layout {
+            latent_frames: 3,
+            latent_height: 4,
+            latent_width: 4,
+            conditioning_frames: 1,
+            proprio_frame: None,
+            wrist_frame: None,
+            primary_frame: None,
+            action_frame: 1,
+            future_proprio_frame: None,
+            future_wrist_frame: None,
+            future_primary_frame: None,
+            value_frame: None,
+            action_chunk: 1,
+            action_dim: 1,
+            proprio_dim: 1,
+        };
+        let dit = CosmosDit::new(&cfg, RandomBackend::new(11).var_builder(DType::F32, d)).unwrap();
+        let noise = |seed, shape: &[usize]| wamachine_solver::SeededNoise::new(seed).standard_normal(shape, d).unwrap();
+        let mask = Tensor::zeros((1, 1, 3, 4, 4), DType::F32, d).unwrap();
+        let cond = dit.prepare(&noise(1, &[1, 5, 8]), &mask, None).unwrap();
+        let input =
+            DitInput { x: noise(2, &[1, 16, 3, 4, 4]), timesteps: Tensor::new(&[[0.2f32, 0.5, 0.7]], d).unwrap() };
+        (dit, input, cond)
+    }
+
+    /// VLA-Cache's row-subset block: the computed rows equal the full block's, the others keep
+    /// their input values; the attention scores are a distribution over the tokens.
+    #[test]
+    fn block_rows_equal_the_full_block_on_their_rows() {
+        let (dit, input, cond) = small();
+        let (h, ctx) = dit.embed(&input, &cond).unwrap();
+        let rows: Vec<u32> = vec![0, 3, 5, 6, 9, 11];
+        let index = Tensor::new(rows.as_slice(), &Device::Cpu).unwrap();
+        let full = dit.blocks(h.clone(), 1..2, &ctx, &cond).unwrap().into_stream(Stream::Joint).unwrap();
+        let part = dit.block_rows(1, h.clone(), &index, &ctx, &cond).unwrap().into_stream(Stream::Joint).unwrap();
+        let flat = |t: &Tensor| t.reshape((12, 24)).unwrap().to_vec2::<f32>().unwrap();
+        let (full, part, before) = (flat(&full), flat(&part), flat(h.get(Stream::Joint).unwrap()));
+        for r in 0..12 {
+            let want = if rows.contains(&(r as u32)) { &full[r] } else { &before[r] };
+            let err = want.iter().zip(&part[r]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(err < 1e-5, "row {r}: max error {err}");
+        }
+        let scores = dit.attention_to(0, &h, &index, &ctx, &cond).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(scores.len(), 12);
+        assert!((scores.iter().sum::<f32>() - 1.0).abs() < 1e-5 && scores.iter().all(|s| *s > 0.0));
+    }
 
     #[test]
     fn nearest_resize_takes_every_kth_pixel() {
