@@ -12,13 +12,17 @@ use super::run::ModeRun;
 
 const NATIVE: RGBColor = RGBColor(80, 80, 80);
 
-fn mode_color(mode: Mode) -> RGBColor {
+pub fn mode_color(mode: Mode) -> RGBColor {
     match mode {
         Mode::Native => NATIVE,
         Mode::Stateful => RGBColor(31, 119, 180),
         Mode::NoTr => RGBColor(255, 127, 14),
         Mode::NoOr => RGBColor(44, 160, 44),
         Mode::NoRr => RGBColor(148, 103, 189),
+        Mode::RtiDp => RGBColor(214, 39, 40),
+        Mode::Rtc => RGBColor(140, 86, 75),
+        Mode::VlaCache => RGBColor(227, 119, 194),
+        Mode::Bac => RGBColor(23, 190, 207),
     }
 }
 

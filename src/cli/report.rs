@@ -212,8 +212,9 @@ pub fn branch_ms_line(run: &ModeRun) -> String {
 /// The observation → action road of a mode, per replan: `encode 61.2, DiT 33.1, readout 0.4 ms;
 /// beside the actions: ψ 120.5, encode 60.8, DiT 12.0 ms`.
 pub fn road_line(run: &ModeRun) -> String {
-    let r = run.details().road;
-    format!(
+    let d = run.details();
+    let r = d.road;
+    let mut line = format!(
         "encode {}, DiT {}, readout {} ms; beside the actions: ψ {}, encode {}, DiT {} ms",
         ms(r.encode_ms),
         ms(r.dit_ms),
@@ -221,7 +222,14 @@ pub fn road_line(run: &ModeRun) -> String {
         ms(r.anticipatory_forecast_ms),
         ms(r.anticipatory_encode_ms),
         ms(r.anticipatory_dit_ms)
-    )
+    );
+    if d.vjp_ms_per_replan > 0.0 {
+        line.push_str(&format!("; RTC's VJP {} ms (outside the DiT clock)", ms(d.vjp_ms_per_replan)));
+    }
+    if let Some(f) = d.token_reuse_fraction {
+        line.push_str(&format!("; VLA-Cache reused {:.1} % of the token-layers", 100.0 * f));
+    }
+    line
 }
 
 /// The details of the native mode, if it ran.
@@ -283,6 +291,8 @@ pub fn gpu_json(model: &str, device: &Device, runs: &[ModeRun], gpu: &[Option<Va
                 m.insert("branch_step_ms_per_replan".into(), json!(d.branch_step_ms_per_replan));
                 m.insert("branch_prepare_ms_per_replan".into(), json!(d.branch_prepare_ms_per_replan));
                 m.insert("road_ms_per_replan".into(), json!(d.road));
+                m.insert("vjp_ms_per_replan".into(), json!(d.vjp_ms_per_replan));
+                m.insert("token_reuse_fraction".into(), json!(d.token_reuse_fraction));
                 if let Some(c) = cost_weighted(r, native.as_ref()) {
                     m.insert("gpu_vs_cost_weighted_layers".into(), json!(c.excess));
                     m.insert("cost_weighted_expected_ms_per_replan".into(), json!(c.expected_ms_per_replan));
@@ -379,6 +389,7 @@ mod tests {
             action_rmse_vs_native: None,
             unconsumed_prefix: false,
             prefix_wait_ms: 0.0,
+            vjp_ms: 0.0,
         };
         let episode = EpisodeReport {
             episode: 0,

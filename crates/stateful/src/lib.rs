@@ -61,6 +61,7 @@
 //!   runs the prefix inside `anticipate`, outside the O2A window (as the concurrent worker does
 //!   while the actions execute).
 
+pub mod baselines;
 pub mod conformance;
 pub mod engine;
 pub mod episode;
@@ -76,6 +77,7 @@ pub mod safety;
 pub mod synthetic;
 pub mod trajectory_remap;
 
+pub use baselines::Method;
 pub use engine::{bind_profile, ActionChunk, Engine, ReplanOutput};
 pub use episode::{Episode, EpisodeConfig, Execution, Forecast, ObservationSource, Recording, SourceStep};
 pub use error::{EngineError, ModelError, ModelResult, Result};
@@ -88,8 +90,8 @@ pub use metrics::{
     SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{
-    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,
-    TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, FieldTokens, ModelSpec, Observation, ScoreInput, StepInput,
+    TokenMap, TrackInput, TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
 #[cfg(feature = "faults")]

@@ -226,13 +226,20 @@ pub struct BranchCounters {
     pub anticipatory_steps: usize,
     /// `steps × L`.
     pub dense_layers: usize,
-    /// `reused middles × (e − s)`.
+    /// Layers reused instead of evaluated: RR's middles (`accepts × (e − s)`), BAC's cached
+    /// layers.
     pub skipped_layers: usize,
     pub rr_attempts: usize,
     pub rr_accepts: usize,
     /// Calls of `prepare_branch` (each evaluates `prepare_layers` layers).
     pub prepare_calls: usize,
     pub prepare_layers: usize,
+    /// VLA-Cache: token-layer evaluations of the steps with token reuse (tokens × layers) and
+    /// how many of them were reused from the cache instead.
+    #[serde(default)]
+    pub token_layers: usize,
+    #[serde(default)]
+    pub reused_token_layers: usize,
 }
 
 impl BranchCounters {
@@ -252,6 +259,8 @@ impl BranchCounters {
             rr_accepts,
             prepare_calls,
             prepare_layers,
+            token_layers,
+            reused_token_layers,
         } = other;
         self.steps += steps;
         self.anticipatory_steps += anticipatory_steps;
@@ -261,6 +270,8 @@ impl BranchCounters {
         self.rr_accepts += rr_accepts;
         self.prepare_calls += prepare_calls;
         self.prepare_layers += prepare_layers;
+        self.token_layers += token_layers;
+        self.reused_token_layers += reused_token_layers;
     }
 }
 
@@ -313,6 +324,10 @@ pub struct ReplanRecord {
     /// episode's worker (0 when the prefix had finished first, or ran inline).
     #[serde(default)]
     pub prefix_wait_ms: f64,
+    /// Host ms of RTC's vector–Jacobian products (the backward passes through the DiT, device
+    /// synchronized), outside the DiT clock.
+    #[serde(default)]
+    pub vjp_ms: f64,
 }
 
 impl ReplanRecord {
@@ -460,6 +475,12 @@ pub struct ModeDetails {
     /// after each stage, DiT ms from the DiT clock).
     #[serde(default)]
     pub road: Road,
+    /// RTC's vector–Jacobian products per replan (host ms), beside the DiT time.
+    #[serde(default)]
+    pub vjp_ms_per_replan: f64,
+    /// VLA-Cache: reused / evaluated token-layers over the steps with token reuse.
+    #[serde(default)]
+    pub token_reuse_fraction: Option<f64>,
 }
 
 /// Means per replan of each stage of the road a mode ran: in front of the actions, and beside
@@ -532,6 +553,10 @@ impl ModeDetails {
         d.prefixes_started = records.iter().filter(|r| r.prefix_started).count();
         d.prefixes_used = records.iter().filter(|r| r.prefix_used).count();
         d.road = Road::aggregate(&records);
+        d.vjp_ms_per_replan = records.iter().map(|r| r.vjp_ms).sum::<f64>() / records.len().max(1) as f64;
+        let tokens =
+            |f: &dyn Fn(&BranchCounters) -> usize| records.iter().flat_map(|r| &r.branches).map(f).sum::<usize>();
+        d.token_reuse_fraction = ratio(tokens(&|c| c.reused_token_layers), tokens(&|c| c.token_layers));
         d
     }
 }
@@ -678,6 +703,8 @@ mod tests {
                 rr_accepts: rr.1,
                 prepare_calls: 0,
                 prepare_layers: 0,
+                token_layers: 0,
+                reused_token_layers: 0,
             }],
             prefix_started: prefix.0,
             prefix_used: prefix.1,
@@ -688,6 +715,7 @@ mod tests {
             action_rmse_vs_native: None,
             unconsumed_prefix: false,
             prefix_wait_ms: 0.0,
+            vjp_ms: 0.0,
         }
     }
 

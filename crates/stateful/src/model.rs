@@ -174,6 +174,27 @@ pub struct ScoreInput {
     pub delta: Option<Tensor>,
 }
 
+/// The observation tokens of one field (a camera image `[C, H, W]` or `[H, W]`): the image cut
+/// into a `grid` of equal patches (row-major), `rows[i]` the row of patch i on the stream's
+/// token axis (a stream of one sample flattened to `[N, D]`, every dim but the channels being
+/// tokens).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FieldTokens {
+    pub field: String,
+    pub grid: (usize, usize),
+    pub rows: Vec<usize>,
+}
+
+/// Which tokens of a branch carry the observation (VLA-Cache's reuse candidates) and which
+/// produce the actions (whose attention scores task relevance).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TokenMap {
+    pub stream: Stream,
+    pub fields: Vec<FieldTokens>,
+    /// The action tokens, rows of the same stream.
+    pub queries: Vec<usize>,
+}
+
 /// A World Action Model as the stateful engine drives it.
 ///
 /// Implementations are the per-model adapters (`wamachine-policy`: `CosmosAdapter`,
@@ -264,6 +285,77 @@ pub trait WamModel: Send + 'static {
     /// field of the real observation, compared as is ([`score_every_field`]).
     fn score_inputs(&self, predicted: &Observation, real: &Observation) -> ModelResult<Vec<ScoreInput>> {
         score_every_field(predicted, real)
+    }
+
+    // ------------------------------------------------------------- baseline accelerators
+
+    /// `(branch, track)` of the latent holding the action chunk (RTI-DP's warm start, RTC's
+    /// guidance); `None` when the model does not say.
+    fn action_track(&self) -> Option<(usize, usize)> {
+        None
+    }
+
+    /// The action chunk `[H, D]` in model units held by a clean latent of the action track;
+    /// differentiable (RTC reads it through autograd). Default: the latent is the chunk
+    /// (`[…, H, D]`).
+    fn action_rows(&self, x0: &Tensor) -> ModelResult<Tensor> {
+        let dims = x0.dims();
+        let (h, d) = match dims {
+            [.., h, d] => (*h, *d),
+            _ => return Err(ModelError::msg(format!("an action latent of shape {dims:?} has no [H, D] chunk"))),
+        };
+        Ok(x0.reshape((h, d))?)
+    }
+
+    /// `latent` of the action track with its action chunk replaced by `rows` `[H, D]` (the
+    /// inverse of [`WamModel::action_rows`]); shape and dtype kept. Default: the rows are the
+    /// latent.
+    fn with_action_rows(&self, latent: &Tensor, rows: &Tensor) -> ModelResult<Tensor> {
+        Ok(rows.reshape(latent.shape())?.to_dtype(latent.dtype())?)
+    }
+
+    /// The observation and action tokens of `branch` (VLA-Cache); `None` when the model does
+    /// not say (then VLA-Cache reuses nothing on it).
+    fn token_map(&self, branch: usize) -> Option<TokenMap> {
+        let _ = branch;
+        None
+    }
+
+    /// Layer `layer` with only the rows `active` (u32, on the flattened token axis) of
+    /// `stream` computed: the other rows of that stream keep their input values (the caller
+    /// replaces them with cached ones) and still serve as keys and values. Must equal
+    /// [`WamModel::blocks`] on the active rows. Default: the whole layer (no saving).
+    #[allow(clippy::too_many_arguments)]
+    fn block_rows(
+        &self,
+        branch: usize,
+        h: Hidden,
+        layer: usize,
+        stream: Stream,
+        active: &Tensor,
+        ctx: &Self::StepCtx,
+        cond: &Self::Condition,
+    ) -> ModelResult<Hidden> {
+        let _ = (stream, active);
+        self.blocks(branch, h, layer..layer + 1, ctx, cond)
+    }
+
+    /// The self-attention `queries` pay to every row of `stream` at the input of layer
+    /// `layer` — softmax over the keys, mean over heads and queries — or `None` when the model
+    /// does not expose it (VLA-Cache's task relevance).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_scores(
+        &self,
+        branch: usize,
+        h: &Hidden,
+        layer: usize,
+        stream: Stream,
+        queries: &[usize],
+        ctx: &Self::StepCtx,
+        cond: &Self::Condition,
+    ) -> ModelResult<Option<Vec<f32>>> {
+        let _ = (branch, h, layer, stream, queries, ctx, cond);
+        Ok(None)
     }
 }
 

@@ -45,6 +45,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use wamachine_core::LayerSplit;
 
+use crate::baselines::{BaselineProfiles, Method};
 use crate::machine::PathKind;
 
 /// A profile problem: which field (a dotted path such as `profile.rr.gamma_cos` or
@@ -82,7 +83,9 @@ impl Default for Mechanisms {
     }
 }
 
-/// The evaluation modes of the bench/eval JSON (CONVENTIONS "Names").
+/// The evaluation modes of the bench/eval JSON (CONVENTIONS "Names"): the runtime's own
+/// (native, stateful, the ablations) and the paper's baseline accelerators
+/// ([`crate::baselines`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Mode {
@@ -93,10 +96,30 @@ pub enum Mode {
     NoTr,
     NoOr,
     NoRr,
+    RtiDp,
+    Rtc,
+    VlaCache,
+    Bac,
 }
 
 impl Mode {
-    pub const ALL: [Mode; 5] = [Mode::Native, Mode::Stateful, Mode::NoTr, Mode::NoOr, Mode::NoRr];
+    pub const ALL: [Mode; 9] = [
+        Mode::Native,
+        Mode::Stateful,
+        Mode::NoTr,
+        Mode::NoOr,
+        Mode::NoRr,
+        Mode::RtiDp,
+        Mode::Rtc,
+        Mode::VlaCache,
+        Mode::Bac,
+    ];
+
+    /// The ablation table: native, stateful and each mechanism switched off.
+    pub const ABLATION: [Mode; 5] = [Mode::Native, Mode::Stateful, Mode::NoTr, Mode::NoOr, Mode::NoRr];
+
+    /// The paper's comparison: native, stateful and the four baseline accelerators.
+    pub const COMPARE: [Mode; 6] = [Mode::Native, Mode::Stateful, Mode::RtiDp, Mode::Rtc, Mode::VlaCache, Mode::Bac];
 
     /// The JSON mode key.
     pub fn key(&self) -> &'static str {
@@ -106,18 +129,32 @@ impl Mode {
             Mode::NoTr => "no_tr",
             Mode::NoOr => "no_or",
             Mode::NoRr => "no_rr",
+            Mode::RtiDp | Mode::Rtc | Mode::VlaCache | Mode::Bac => self.method().key(),
         }
     }
 
-    /// The mechanism switches of the mode.
+    /// The mechanism switches of the mode (all off for a baseline accelerator).
     pub fn mechanisms(&self) -> Mechanisms {
         let on = Mechanisms::default();
         match self {
-            Mode::Native => Mechanisms { tr: false, or: false, rr: false },
             Mode::Stateful => on,
             Mode::NoTr => Mechanisms { tr: false, ..on },
             Mode::NoOr => Mechanisms { or: false, ..on },
             Mode::NoRr => Mechanisms { rr: false, ..on },
+            Mode::Native | Mode::RtiDp | Mode::Rtc | Mode::VlaCache | Mode::Bac => {
+                Mechanisms { tr: false, or: false, rr: false }
+            }
+        }
+    }
+
+    /// The algorithm of the mode's replans.
+    pub fn method(&self) -> Method {
+        match self {
+            Mode::RtiDp => Method::RtiDp,
+            Mode::Rtc => Method::Rtc,
+            Mode::VlaCache => Method::VlaCache,
+            Mode::Bac => Method::Bac,
+            _ => Method::Wamachine,
         }
     }
 }
@@ -126,7 +163,8 @@ impl std::str::FromStr for Mode {
     type Err = ProfileError;
     fn from_str(s: &str) -> PResult<Self> {
         Mode::ALL.into_iter().find(|m| m.key() == s).ok_or_else(|| {
-            ProfileError::new("mode", format!("unknown mode `{s}`, expected native, stateful, no_tr, no_or or no_rr"))
+            let keys: Vec<&str> = Mode::ALL.iter().map(Mode::key).collect();
+            ProfileError::new("mode", format!("unknown mode `{s}`, expected one of {}", keys.join(", ")))
         })
     }
 }
@@ -429,9 +467,15 @@ impl BranchProfile {
 pub struct Profile {
     #[serde(default)]
     pub mechanisms: Mechanisms,
+    /// The algorithm of every replan (a baseline accelerator runs with the mechanisms off).
+    #[serde(default)]
+    pub method: Method,
     pub rr: RrProfile,
     pub or: OrProfile,
     pub branch: Vec<BranchProfile>,
+    /// The parameters of the baseline accelerators ([`crate::baselines`]).
+    #[serde(default)]
+    pub baselines: BaselineProfiles,
 }
 
 impl Profile {
@@ -476,9 +520,21 @@ impl Profile {
         self.branch.iter().find(|b| b.name == name)
     }
 
-    /// Sets the mechanism switches of an evaluation mode.
+    /// The profile with every baseline table it lacks taken from `defaults` (a model folder's
+    /// profile completed by its architecture's `models/<id>.toml`).
+    pub fn with_missing_baselines(mut self, defaults: &BaselineProfiles) -> Self {
+        let b = &mut self.baselines;
+        b.rti_dp = b.rti_dp.take().or_else(|| defaults.rti_dp.clone());
+        b.rtc = b.rtc.take().or_else(|| defaults.rtc.clone());
+        b.vla_cache = b.vla_cache.take().or_else(|| defaults.vla_cache.clone());
+        b.bac = b.bac.take().or_else(|| defaults.bac.clone());
+        self
+    }
+
+    /// Sets the mechanism switches and the method of an evaluation mode.
     pub fn with_mode(mut self, mode: Mode) -> Self {
         self.mechanisms = mode.mechanisms();
+        self.method = mode.method();
         self
     }
 
@@ -486,7 +542,8 @@ impl Profile {
     /// `[profile]` table, array entries addressed by name: `rr.gamma_cos=0.9`, `or.tau=0.2`,
     /// `or.force=rate:0.838`, `mechanisms.tr=false`, `branch.video.split.q=3`,
     /// `branch.action.track.action.shift=2`, `branch.joint.track.joint.scope=1..`,
-    /// `or.component.state.weight=0.5`; plus `mode=no_tr` (native, stateful, no_tr, no_or, no_rr).
+    /// `or.component.state.weight=0.5`, `baselines.rtc.delay=3`; plus `mode=no_tr` (any
+    /// [`Mode`] key).
     /// Values are TOML values (`0.9`, `true`, `{ q = 1, s = 2, e = 3, L = 4 }`); anything that
     /// does not parse as one is taken as a string. On error the profile is unchanged.
     pub fn apply_override(&mut self, assignment: &str) -> PResult<()> {
@@ -497,7 +554,9 @@ impl Profile {
         let field = format!("profile.{key}");
         if key == "mode" {
             let mode: Mode = raw.parse().map_err(|e: ProfileError| ProfileError::new(field, e.message))?;
-            self.mechanisms = mode.mechanisms();
+            let updated = self.clone().with_mode(mode);
+            updated.validate()?;
+            *self = updated;
             return Ok(());
         }
         let mut tree = toml::Value::try_from(&*self).map_err(|e| ProfileError::new("profile", e.to_string()))?;
@@ -583,6 +642,139 @@ impl Profile {
                 ));
             }
             self.validate_branch(i, b)?;
+        }
+        self.validate_baselines()
+    }
+
+    /// The baseline tables present, and the one the method needs.
+    fn validate_baselines(&self) -> PResult<()> {
+        let b = &self.baselines;
+        if self.method != Method::Wamachine {
+            let m = self.mechanisms;
+            if m.tr || m.or || m.rr {
+                return Err(ProfileError::new(
+                    "profile.method",
+                    format!("{} runs with every mechanism off (tr, or, rr = false)", self.method.key()),
+                ));
+            }
+            let present = match self.method {
+                Method::RtiDp => b.rti_dp.is_some(),
+                Method::Rtc => b.rtc.is_some(),
+                Method::VlaCache => b.vla_cache.is_some(),
+                Method::Bac => b.bac.is_some(),
+                Method::Wamachine => true,
+            };
+            if !present {
+                return Err(ProfileError::new(
+                    format!("profile.baselines.{}", self.method.key()),
+                    "the profile has no parameters for this method",
+                ));
+            }
+        }
+        let names: Vec<&str> = self.branch.iter().map(|x| x.name.as_str()).collect();
+        let same_branches = |field: &str, got: Vec<&str>| -> PResult<()> {
+            if got != names {
+                return Err(ProfileError::new(
+                    field,
+                    format!("branches [{}] must be the profile's [{}]", got.join(", "), names.join(", ")),
+                ));
+            }
+            Ok(())
+        };
+        if let Some(r) = &b.rti_dp {
+            let f = |name: &str| format!("profile.baselines.rti_dp.{name}");
+            if r.execute == 0 {
+                return Err(ProfileError::new(f("execute"), "must be ≥ 1, got 0"));
+            }
+            same_branches(&f("branch"), r.branch.iter().map(|x| x.name.as_str()).collect())?;
+            for (rb, bp) in r.branch.iter().zip(&self.branch) {
+                let g = |name: &str| format!("profile.baselines.rti_dp.branch[{}].{name}", rb.name);
+                if rb.entry_stage >= bp.stages {
+                    let message = format!("must be < stages ({}), got {}", bp.stages, rb.entry_stage);
+                    return Err(ProfileError::new(g("entry_stage"), message));
+                }
+                if rb.steps == 0 || rb.entry_stage + rb.steps > bp.stages {
+                    let message = format!(
+                        "must be in [1, stages − entry_stage] = [1, {}], got {}",
+                        bp.stages - rb.entry_stage,
+                        rb.steps
+                    );
+                    return Err(ProfileError::new(g("steps"), message));
+                }
+                if !rb.relaxation.is_finite() || rb.relaxation <= 0.0 {
+                    return Err(ProfileError::new(
+                        g("relaxation"),
+                        format!("must be finite and > 0, got {}", rb.relaxation),
+                    ));
+                }
+                let tracks: Vec<&str> = bp.track.iter().map(|t| t.name.as_str()).collect();
+                let warm: Vec<&str> = rb.warm.keys().map(String::as_str).collect();
+                let mut sorted = tracks.clone();
+                sorted.sort_unstable();
+                if warm != sorted {
+                    let message =
+                        format!("needs one entry per track [{}], got [{}]", tracks.join(", "), warm.join(", "));
+                    return Err(ProfileError::new(g("warm"), message));
+                }
+            }
+        }
+        if let Some(r) = &b.rtc {
+            let f = |name: &str| format!("profile.baselines.rtc.{name}");
+            if r.execute == 0 || r.delay > r.execute {
+                return Err(ProfileError::new(
+                    f("execute"),
+                    format!("must be ≥ max(1, delay = {}), got {}", r.delay, r.execute),
+                ));
+            }
+            if !(r.max_guidance.is_finite() && r.max_guidance >= 0.0) {
+                return Err(ProfileError::new(
+                    f("max_guidance"),
+                    format!("must be finite and ≥ 0, got {}", r.max_guidance),
+                ));
+            }
+        }
+        if let Some(v) = &b.vla_cache {
+            let f = |name: &str| format!("profile.baselines.vla_cache.{name}");
+            for (name, value, lo) in [
+                ("similarity", v.similarity, -1.0),
+                ("relevance", v.relevance, 0.0),
+                ("strength", v.strength, 0.0),
+                ("start_fraction", v.start_fraction, 0.0),
+                ("relevance_layer_fraction", v.relevance_layer_fraction, 0.0),
+            ] {
+                if !(value.is_finite() && (lo..=1.0).contains(&value)) {
+                    return Err(ProfileError::new(f(name), format!("must be in [{lo}, 1], got {value}")));
+                }
+            }
+        }
+        if let Some(c) = &b.bac {
+            let f = |name: &str| format!("profile.baselines.bac.{name}");
+            if c.updates == 0 {
+                return Err(ProfileError::new(f("updates"), "must be ≥ 1, got 0"));
+            }
+            same_branches(&f("branch"), c.branch.iter().map(|x| x.name.as_str()).collect())?;
+            for (cb, bp) in c.branch.iter().zip(&self.branch) {
+                let g = format!("profile.baselines.bac.branch[{}].schedule", cb.name);
+                let l = bp.split.l;
+                if !cb.schedule.is_empty() && cb.schedule.len() != l {
+                    return Err(ProfileError::new(
+                        g,
+                        format!("needs one entry per layer ({l}), got {}", cb.schedule.len()),
+                    ));
+                }
+                for (layer, steps) in cb.schedule.iter().enumerate() {
+                    if steps.first() != Some(&0)
+                        || steps.windows(2).any(|w| w[0] >= w[1])
+                        || steps.iter().any(|s| *s >= bp.stages)
+                    {
+                        let message = format!(
+                            "layer {layer}: stages must rise from 0 and stay below {}, got {steps:?}",
+                            bp.stages
+                        );
+                        return Err(ProfileError::new(g, message));
+                    }
+                }
+            }
         }
         Ok(())
     }

@@ -131,7 +131,7 @@ fn layer_evaluations_drop_as_the_profile_predicts() {
 #[test]
 fn layer_accounting_identity_in_every_mode() {
     fn check<M: WamModel>(make: fn(u64) -> M, text: &str) {
-        for mode in Mode::ALL {
+        for mode in Mode::ABLATION {
             let p = profile(text, &[&format!("mode={}", mode.key())]);
             let spec = make(5).spec().clone();
             let r = run(make(5), p.clone(), 12, config(Execution::Synchronous));

@@ -22,7 +22,9 @@ fn every_model_file_parses_and_validates() {
         assert_eq!((p.rr.force, p.or.force), (GateForce::Natural, GateForce::Natural));
         assert_eq!(p.or.kappa_reset, KappaReset::EveryRefresh);
         for mode in Mode::ALL {
-            assert_eq!(p.clone().with_mode(mode).mechanisms, mode.mechanisms());
+            let m = p.clone().with_mode(mode);
+            assert_eq!((m.mechanisms, m.method), (mode.mechanisms(), mode.method()));
+            m.validate().unwrap_or_else(|e| panic!("{id} in mode {}: {e}", mode.key()));
         }
         // The model id at the top of the file matches.
         let text = std::fs::read_to_string(models_dir().join(format!("{id}.toml"))).unwrap();

@@ -19,14 +19,24 @@
 //! fallback, retain, record), `paths.rs` (the branch trajectories of each path) and `step.rs`
 //! (one denoising step). `tally.rs` holds the counters of the replan being built, `bind.rs`
 //! the profile check; `faults.rs` the test-only NaN injection (feature `faults`).
+//!
+//! The baseline accelerators of [`crate::baselines`] run on the same paths with the
+//! mechanisms off, each through one file: `rti_dp.rs` (the warm-started path and the executed
+//! actions), `rtc.rs` (the guided step and the executed actions), `vla_cache.rs` (token
+//! selection and the layers with reused rows), `bac.rs` (the layers on a schedule, and the
+//! calibration replan).
 
+mod bac;
 mod bind;
 #[cfg(feature = "faults")]
 mod faults;
 mod paths;
 mod replan;
+mod rtc;
+mod rti_dp;
 mod step;
 mod tally;
+mod vla_cache;
 
 use std::time::Instant;
 
@@ -46,8 +56,11 @@ use crate::residual_rescale::RrGate;
 use crate::safety::Fault;
 use crate::safety::{NonFiniteEvent, NonFiniteSource};
 use crate::trajectory_remap::{Retained, TrackLayout};
+pub use bac::LayerResiduals;
 use paths::PrefixRun;
+use rtc::RtcReference;
 use tally::Tally;
+use vla_cache::VlaState;
 
 /// The action chunk of a replan: the device tensor and its host copy (the one action read).
 #[derive(Clone, Debug)]
@@ -88,17 +101,25 @@ pub struct Engine<M: WamModel> {
     /// The counters of the next replan, which its anticipatory prefix starts.
     next: Tally,
     last: Option<LastReplan<M::Condition>>,
+    /// RTC's reference for the replan being run.
+    rtc: Option<RtcReference>,
+    /// VLA-Cache's token cache and selection.
+    vla: VlaState,
+    /// BAC's calibration replan: the residuals recorded so far.
+    recording: Option<LayerResiduals>,
     #[cfg(feature = "faults")]
     faults: Vec<Fault>,
     records: Vec<ReplanRecord>,
     trace: Vec<TraceEvent>,
 }
 
-/// What the model's forecast ψ needs from the last replan.
+/// What the model's forecast ψ (and a baseline accelerator) needs from the last replan.
 struct LastReplan<C> {
     cond: C,
     samples: Vec<BranchSample>,
     observation: Observation,
+    /// The whole action chunk it planned (the executed part may be shorter).
+    chunk: ActionChunk,
 }
 
 impl<M: WamModel> Engine<M> {
@@ -118,6 +139,9 @@ impl<M: WamModel> Engine<M> {
             prefix: None,
             next: Tally::new(branches),
             last: None,
+            rtc: None,
+            vla: VlaState::default(),
+            recording: None,
             #[cfg(feature = "faults")]
             faults: Vec::new(),
             records: Vec::new(),
@@ -165,6 +189,8 @@ impl<M: WamModel> Engine<M> {
         self.prefix = None;
         self.next = Tally::new(self.branches());
         self.last = None;
+        self.rtc = None;
+        self.vla = VlaState::default();
         self.records.clear();
         self.trace.clear();
         let _ = self.clock.take();

@@ -3,6 +3,7 @@
 //! the branches run to the end after their `prepare_branch`.
 
 use candle_core::Tensor;
+use wamachine_core::Hidden;
 use wamachine_solver::{History, Solver, SolverState};
 
 use super::{Ctx, Engine, Step, Tally};
@@ -17,8 +18,8 @@ use crate::trajectory_remap;
 /// The initial latents of one replan (per branch, per track) and their stages.
 #[derive(Clone, Debug)]
 pub(super) struct ReplanInit {
-    latents: Vec<Vec<Tensor>>,
-    stages: Vec<usize>,
+    pub latents: Vec<Vec<Tensor>>,
+    pub stages: Vec<usize>,
 }
 
 /// One branch trajectory in progress.
@@ -33,6 +34,8 @@ pub(super) struct BranchRun {
     pub captured: Vec<Option<Tensor>>,
     /// Whether Residual Rescaling runs on this trajectory.
     pub rr: bool,
+    /// BAC: the residual of each layer segment (at its first layer) while a later stage reuses it.
+    pub bac: Vec<Option<Hidden>>,
 }
 
 impl BranchRun {
@@ -204,7 +207,14 @@ impl<M: WamModel> Engine<M> {
 
     /// A trajectory of branch `b` on `path` from its initial latents, RR on where the profile
     /// lists the path.
-    fn start_run(&self, b: usize, path: PathKind, cond: &M::Condition, init: &ReplanInit, ctx: Ctx) -> Step<BranchRun> {
+    pub(super) fn start_run(
+        &self,
+        b: usize,
+        path: PathKind,
+        cond: &M::Condition,
+        init: &ReplanInit,
+        ctx: Ctx,
+    ) -> Step<BranchRun> {
         let bp = &self.profile.branch[b];
         let (retain, stages) = (bp.retain_stage, bp.stages);
         let rr = !ctx.reference && self.profile.mechanisms.rr && bp.rr_on(path);
@@ -226,7 +236,7 @@ impl<M: WamModel> Engine<M> {
             solvers.push(solver);
             states.push(state);
         }
-        Ok(BranchRun { branch: b, path, solvers, states, layer: None, captured, rr })
+        Ok(BranchRun { branch: b, path, solvers, states, layer: None, captured, rr, bac: Vec::new() })
     }
 
     /// Resumes a retained prefix trajectory under the real condition: new solvers (their
@@ -250,7 +260,7 @@ impl<M: WamModel> Engine<M> {
     }
 
     /// `prepare_branch` of branch `b` inside a DiT span of its own.
-    fn prepare(
+    pub(super) fn prepare(
         &mut self,
         b: usize,
         cond: &mut M::Condition,
@@ -267,7 +277,7 @@ impl<M: WamModel> Engine<M> {
     }
 
     /// Denoising steps until the trajectory reaches stage `until`.
-    fn advance(
+    pub(super) fn advance(
         &mut self,
         run: &mut BranchRun,
         cond: &M::Condition,

@@ -7,6 +7,7 @@ use candle_core::DType;
 
 use super::paths::{BranchRun, PrefixRun};
 use super::{ActionChunk, Ctx, Engine, Halt, LastReplan, ReplanOutput, Step, Tally};
+use crate::baselines::Method;
 use crate::error::{During, EngineError, Result};
 use crate::machine::{Phase, PrefixOutcome, RefreshReason, ReplanStart};
 use crate::metrics::ReplanPath;
@@ -36,18 +37,25 @@ impl<M: WamModel> Engine<M> {
         let (mut cond, encode_ms) = self.timed("condition", |m| m.condition(observation))?;
         tally.encode_ms = encode_ms;
         let (start, or_score) = self.observe(observation, t, &mut tally)?;
+        self.rtc = self.rtc_reference()?;
+        self.select_tokens(observation)?;
         let Completed { path, runs, samples, actions } = self.run_with_fallback(start, &mut cond, t, &mut tally)?;
 
         self.retained = if self.profile.mechanisms.tr { Some(self.retain(&runs)?) } else { None };
         #[cfg(feature = "faults")]
         self.corrupt_retained(t)?;
-        self.last = Some(LastReplan { cond, samples, observation: observation.clone() });
+        let executed = match self.profile.method {
+            Method::RtiDp => self.rti_dp_executed(&actions)?,
+            Method::Rtc => self.rtc_executed(&actions)?,
+            _ => actions.clone(),
+        };
+        self.last = Some(LastReplan { cond, samples, observation: observation.clone(), chunk: actions });
         let foreground = self.clock.take();
         let record = tally.into_record(t, path, or_score, self.machine.kappa(), foreground);
         self.records.push(record.clone());
         self.machine.actions_emitted()?;
         self.drain_trace();
-        Ok(ReplanOutput { actions, record })
+        Ok(ReplanOutput { actions: executed, record })
     }
 
     /// The machine's decision on the real observation, scoring a ready prefix's predicted
@@ -122,7 +130,11 @@ impl<M: WamModel> Engine<M> {
             (ReplanStart::Continue, Some(prefix)) => self.run_continue(prefix, cond, ctx, tally),
             (ReplanStart::Continue, None) => Err(EngineError::Usage("an accepted prefix without state".into()).into()),
             (ReplanStart::Refresh(reason), prefix) if !matches!(reason, RefreshReason::NonFinite(_)) => {
-                self.run_refresh(prefix.map(|p| p.init), cond, ctx, tally)
+                if self.profile.method == Method::RtiDp && self.last.is_some() {
+                    self.run_rti_dp(cond, ctx, tally)
+                } else {
+                    self.run_refresh(prefix.map(|p| p.init), cond, ctx, tally)
+                }
             }
             _ => self.run_fresh(cond, ctx, tally),
         }
@@ -142,7 +154,7 @@ impl<M: WamModel> Engine<M> {
 
     /// The final samples of every branch, and the readout from them with its one host read; a
     /// non-finite action halts the replan.
-    fn read_out(
+    pub(super) fn read_out(
         &mut self,
         runs: &[BranchRun],
         cond: &M::Condition,

@@ -7,18 +7,20 @@
 //!                ─► tail [e,L) ─► output ─► one finiteness read ─► solver update
 //! ```
 //!
-//! Without RR the layers are one `blocks(0..L)`. Embed to probe and middle to output are DiT
-//! spans; the gate with its host read and the reuse lie between them, the finiteness read and
-//! the solver update after them.
+//! Without RR the layers are one `blocks(0..L)` — or, under a baseline accelerator, BAC's
+//! scheduled layers or VLA-Cache's layers with reused rows; RTC guides the step's outputs
+//! (`rtc.rs`). Embed to probe and middle to output are DiT spans; the gate with its host read
+//! and the reuse lie between them, the finiteness read and the solver update after them.
 
 use std::ops::Range;
 
 use candle_core::Tensor;
 use wamachine_core::{Hidden, Segment};
-use wamachine_solver::SolverError;
+use wamachine_solver::{History, SolverError, SolverState};
 
 use super::paths::BranchRun;
 use super::{Ctx, Engine, Halt, Step, Tally};
+use crate::baselines::Method;
 use crate::error::{During, EngineError};
 use crate::machine::{Decision, RrDecision};
 use crate::metrics::SpanKind;
@@ -27,13 +29,15 @@ use crate::residual_rescale::{hidden_flag, reuse, LayerState};
 use crate::safety::{finite_flags, NonFiniteSource};
 
 /// What the forward of one step produced.
-struct Forward {
+pub(super) struct Forward {
     /// The solver model output of every track.
-    outputs: Vec<Tensor>,
+    pub outputs: Vec<Tensor>,
     /// The RR decision (`None` where RR does not run).
-    decision: Option<RrDecision>,
+    pub decision: Option<RrDecision>,
     /// (p_a, R_a) of a step that ran the middle under RR, stored once it reads finite.
-    layer: Option<LayerState>,
+    pub layer: Option<LayerState>,
+    /// Layers reused instead of evaluated outside RR (BAC).
+    pub skipped: usize,
 }
 
 impl<M: WamModel> Engine<M> {
@@ -42,7 +46,12 @@ impl<M: WamModel> Engine<M> {
     pub(super) fn step(&mut self, run: &mut BranchRun, cond: &M::Condition, ctx: Ctx, tally: &mut Tally) -> Step<()> {
         let (b, stage) = (run.branch, run.stage());
         let input = run.input()?;
-        let Forward { outputs, decision, layer } = self.forward(run, &input, cond, ctx, tally)?;
+        let forward = if self.rtc_guides(run, ctx) {
+            self.guided_forward(run, &input, cond, ctx, tally)?
+        } else {
+            self.forward(run, &input, cond, ctx, tally)?
+        };
+        let Forward { outputs, decision, layer, skipped } = forward;
         #[cfg(feature = "faults")]
         let outputs = self.corrupt_outputs(ctx, b, stage, outputs)?;
         check_step(&outputs, layer.as_ref(), b, stage, ctx, tally)?;
@@ -60,14 +69,41 @@ impl<M: WamModel> Engine<M> {
         let bp = &self.profile.branch[b];
         run.update(&outputs, bp.retain_stage, ctx)?;
         let split = bp.layer_split();
-        tally.count_step(b, ctx.anticipatory, split.num_layers(), if reused { split.skipped_on_reuse() } else { 0 });
+        let skipped = if reused { split.skipped_on_reuse() } else { skipped };
+        tally.count_step(b, ctx.anticipatory, split.num_layers(), skipped);
         Ok(())
     }
 
-    /// embed → layers → output, in DiT spans; the layers are `blocks(0..L)` where RR does not run.
-    fn forward(
+    /// A step whose trajectory stops here: the call's clean estimate x̂0 of every track is the
+    /// sample (one call at the stage's σ, then straight to σ = 0; RTI-DP's short replans).
+    pub(super) fn step_to_clean(
         &mut self,
-        run: &BranchRun,
+        run: &mut BranchRun,
+        cond: &M::Condition,
+        ctx: Ctx,
+        tally: &mut Tally,
+    ) -> Step<()> {
+        let (b, stage) = (run.branch, run.stage());
+        let input = run.input()?;
+        let Forward { outputs, skipped, .. } = self.forward(run, &input, cond, ctx, tally)?;
+        check_step(&outputs, None, b, stage, ctx, tally)?;
+        let bp = &self.profile.branch[b];
+        for (k, out) in outputs.iter().enumerate() {
+            let track = &input.tracks[k];
+            let solver = &run.solvers[k];
+            let x0 = solver.prediction().denoised(&track.latent, out, track.sigma).during("clean estimate")?;
+            let x0 = x0.to_dtype(run.states[k].latent().dtype()).during("clean estimate")?;
+            run.states[k] = solver.resume(SolverState::new(bp.stages, x0, History::Empty)).during("clean sample")?;
+        }
+        tally.count_step(b, ctx.anticipatory, bp.layer_split().num_layers(), skipped);
+        Ok(())
+    }
+
+    /// embed → layers → output, in DiT spans; the layers are `blocks(0..L)` where neither RR nor
+    /// a layer-level accelerator runs.
+    pub(super) fn forward(
+        &mut self,
+        run: &mut BranchRun,
         input: &StepInput,
         cond: &M::Condition,
         ctx: Ctx,
@@ -76,12 +112,12 @@ impl<M: WamModel> Engine<M> {
         let b = run.branch;
         self.begin_span(ctx, b, SpanKind::Step);
         let (h0, sctx) = self.model.embed(b, input, cond).map_err(|e| self.model_err("embed", e))?;
-        let (h_l, decision, layer) = if run.rr {
+        let (h_l, decision, layer, skipped) = if run.rr {
             let (h_l, decision, layer) = self.rr_layers(run, h0, &sctx, cond, ctx, tally)?;
-            (h_l, Some(decision), layer)
+            (h_l, Some(decision), layer, 0)
         } else {
-            let l = self.profile.branch[b].layer_split().num_layers();
-            (self.blocks(b, h0, 0..l, &sctx, cond)?, None, None)
+            let (h_l, skipped) = self.plain_layers(run, h0, &sctx, cond, ctx, tally)?;
+            (h_l, None, None, skipped)
         };
         let outputs = self.model.output(b, h_l, &sctx, input, cond).map_err(|e| self.model_err("output", e))?;
         self.end_span(ctx);
@@ -90,7 +126,32 @@ impl<M: WamModel> Engine<M> {
                 format!("branch {b}: output returned {} tensors for {} tracks", outputs.len(), run.states.len());
             return Err(EngineError::Mismatch { model: self.model.spec().id.clone(), reason }.into());
         }
-        Ok(Forward { outputs, decision, layer })
+        Ok(Forward { outputs, decision, layer, skipped })
+    }
+
+    /// The layers of a step without RR: BAC's scheduled layers, VLA-Cache's layers with reused
+    /// rows, or `blocks(0..L)` (always so for the native reference); with the layers reused.
+    fn plain_layers(
+        &mut self,
+        run: &mut BranchRun,
+        h0: Hidden,
+        sctx: &M::StepCtx,
+        cond: &M::Condition,
+        ctx: Ctx,
+        tally: &mut Tally,
+    ) -> Step<(Hidden, usize)> {
+        if self.recording.is_some() {
+            return Ok((self.recorded_layers(run, h0, sctx, cond)?, 0));
+        }
+        if !ctx.reference {
+            match self.profile.method {
+                Method::Bac => return self.bac_layers(run, h0, sctx, cond),
+                Method::VlaCache => return Ok((self.vla_layers(run, h0, sctx, cond, ctx, tally)?, 0)),
+                _ => {}
+            }
+        }
+        let l = self.profile.branch[run.branch].layer_split().num_layers();
+        Ok((self.blocks(run.branch, h0, 0..l, sctx, cond)?, 0))
     }
 
     /// The layers under RR: head and probe, the gate on `p_i = h_s − h_q` outside the DiT spans,
@@ -145,7 +206,7 @@ impl<M: WamModel> Engine<M> {
         Ok(decision)
     }
 
-    fn blocks(
+    pub(super) fn blocks(
         &self,
         b: usize,
         h: Hidden,

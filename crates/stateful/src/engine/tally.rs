@@ -22,6 +22,8 @@ pub(super) struct Tally {
     pub anticipatory_encode_ms: f64,
     pub non_finite: Vec<NonFiniteEvent>,
     pub prefix_started: bool,
+    /// Host time of RTC's vector–Jacobian products.
+    pub vjp_ms: f64,
 }
 
 impl Tally {
@@ -36,6 +38,14 @@ impl Tally {
         c.anticipatory_steps += usize::from(anticipatory);
         c.dense_layers += layers;
         c.skipped_layers += skipped;
+    }
+
+    /// VLA-Cache's token reuse of one step of `branch`: `tokens` rows through `layers` layers,
+    /// `reused` rows reused in each.
+    pub fn count_tokens(&mut self, branch: usize, tokens: usize, layers: usize, reused: usize) {
+        let c = &mut self.branches[branch];
+        c.token_layers += tokens * layers;
+        c.reused_token_layers += reused * layers;
     }
 
     /// One RR gate of `branch` that decided.
@@ -88,6 +98,7 @@ impl Tally {
             action_rmse_vs_native: None,
             unconsumed_prefix: false,
             prefix_wait_ms: 0.0,
+            vjp_ms: self.vjp_ms,
         }
     }
 
@@ -101,6 +112,7 @@ impl Tally {
         last.anticipatory_forecast_ms += self.anticipatory_forecast_ms;
         last.anticipatory_encode_ms += self.anticipatory_encode_ms;
         last.host_reads += self.host_reads;
+        last.vjp_ms += self.vjp_ms;
         for (c, p) in last.branches.iter_mut().zip(&self.branches) {
             c.add(p);
         }

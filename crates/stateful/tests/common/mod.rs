@@ -213,6 +213,26 @@ impl WamModel for Joint {
     fn readout(&self, samples: &[BranchSample], _: &JointCond) -> ModelResult<Tensor> {
         Ok(samples[0].tracks[0].narrow(0, 2, 2)?.to_dtype(DType::F32)?.reshape((4, 4))?.tanh()?)
     }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((0, 0))
+    }
+
+    /// Frames 2–3 as the `[4, 4]` chunk (before the readout's tanh).
+    fn action_rows(&self, x0: &Tensor) -> ModelResult<Tensor> {
+        Ok(x0.narrow(0, 2, 2)?.reshape((4, 4))?)
+    }
+
+    fn with_action_rows(&self, latent: &Tensor, rows: &Tensor) -> ModelResult<Tensor> {
+        let rows = rows.reshape((2, 8))?.to_dtype(latent.dtype())?;
+        Ok(Tensor::cat(&[latent.narrow(0, 0, 2)?, rows, latent.narrow(0, 4, 2)?], 0)?)
+    }
+
+    /// The two conditioning frames are the image's two rows; the action frames query.
+    fn token_map(&self, _: usize) -> Option<TokenMap> {
+        let fields = vec![FieldTokens { field: "image".into(), grid: (2, 1), rows: vec![0, 1] }];
+        Some(TokenMap { stream: Stream::Joint, fields, queries: vec![2, 3] })
+    }
 }
 
 // ------------------------------------------------------------------------------------ TwoBranch
@@ -397,6 +417,16 @@ impl WamModel for TwoBranch {
     fn readout(&self, samples: &[BranchSample], _: &TwoCond) -> ModelResult<Tensor> {
         Ok(samples[1].tracks[0].to_dtype(DType::F32)?.tanh()?)
     }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((1, 0))
+    }
+
+    /// Video frame 0 is the image; the future frames query.
+    fn token_map(&self, branch: usize) -> Option<TokenMap> {
+        let fields = vec![FieldTokens { field: "image".into(), grid: (1, 1), rows: vec![0] }];
+        (branch == 0).then(|| TokenMap { stream: Stream::Video, fields, queries: vec![1, 2, 3] })
+    }
 }
 
 // ------------------------------------------------------------------------------------ TriStream
@@ -540,6 +570,16 @@ impl WamModel for TriStream {
 
     fn readout(&self, samples: &[BranchSample], _: &TriCond) -> ModelResult<Tensor> {
         Ok(samples[0].tracks[1].to_dtype(DType::F32)?.tanh()?)
+    }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((0, 1))
+    }
+
+    /// Video frame 0 is the image; the future frames query.
+    fn token_map(&self, _: usize) -> Option<TokenMap> {
+        let fields = vec![FieldTokens { field: "image".into(), grid: (1, 1), rows: vec![0] }];
+        Some(TokenMap { stream: Stream::Video, fields, queries: vec![1, 2] })
     }
 }
 
