@@ -611,8 +611,18 @@ pub fn fastwam(opts: &BuildOptions) -> Result<Built<WamPolicy<FastWamAdapter>>> 
         .with_encoder(encoder)?
         .with_stats(&fastwam_stats(&cfg))?
         .with_cuda_graphs(opts.cuda_graphs);
-    let shift = format!("branch.action.track.action.shift={shift}");
-    let (profile, mut notes) = fit_profile("fastwam", ModelId::Fastwam.profile(), adapter.spec(), &[shift])?;
+    // RTC executes what the model executes natively (the TR shift), half of it frozen
+    let base = ModelId::Fastwam.profile();
+    let mut fit = vec![format!("branch.action.track.action.shift={shift}")];
+    if let Some(rtc) = &base.baselines.rtc {
+        let schedule = serde_json::to_value(rtc.schedule).map_err(|e| bad("rtc schedule", e))?;
+        fit.push(format!(
+            "baselines.rtc={{ delay = {}, execute = {shift}, max_guidance = {:?}, schedule = {schedule} }}",
+            shift / 2,
+            rtc.max_guidance
+        ));
+    }
+    let (profile, mut notes) = fit_profile("fastwam", base, adapter.spec(), &fit)?;
     graphs_note(adapter.cuda_graphs(), "every block segment of both experts", &mut notes);
     notes.extend(file_notes);
     let params = meta.param_count();

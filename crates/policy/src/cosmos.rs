@@ -53,8 +53,8 @@ use wamachine_cosmos::{
 };
 use wamachine_solver::{KarrasConfig, ResMultistep, SchedulePrecision, Solver};
 use wamachine_stateful::{
-    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
-    ScoreInput, StepInput, TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, FieldTokens, ModelError, ModelResult, ModelSpec,
+    Observation, ScoreInput, StepInput, TokenMap, TrackSpec, WamModel,
 };
 use wamachine_vae::{EncodeState, WanVae};
 
@@ -611,6 +611,70 @@ impl WamModel for CosmosAdapter {
             CosmosEncoder::Vae { vae, .. } => self.vae_forecast(vae, &sample, current),
             CosmosEncoder::Dct(codec) => self.dct_forecast(codec, &sample, current),
         }
+    }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((0, 0))
+    }
+
+    /// The action frame's tiled chunk, averaged over its repeats (spec §6), `[chunk, dim]`.
+    fn action_rows(&self, x0: &Tensor) -> ModelResult<Tensor> {
+        let l = self.layout();
+        Ok(l.read_actions(x0)?.reshape((l.action_chunk, l.action_dim))?)
+    }
+
+    /// The chunk tiled into the action frame (spec §6 injection).
+    fn with_action_rows(&self, latent: &Tensor, rows: &Tensor) -> ModelResult<Tensor> {
+        let l = self.layout();
+        Ok(l.inject(latent, l.action_frame, &rows.reshape((1, l.action_chunk * l.action_dim))?)?)
+    }
+
+    /// The wrist and primary frames' tokens on their images' patch grid (one token per
+    /// `patch_spatial` latent cells), the action frame's tokens as the queries.
+    fn token_map(&self, _branch: usize) -> Option<TokenMap> {
+        let cfg = self.denoiser.dit().config();
+        let l = &cfg.layout;
+        let (hp, wp) = (l.latent_height / cfg.patch_spatial, l.latent_width / cfg.patch_spatial);
+        let frame_rows = |f: usize| (f * hp * wp..(f + 1) * hp * wp).collect::<Vec<_>>();
+        let image = self.spec.observation.iter().find(|f| f.name == CAMERAS[0])?.shape.clone();
+        if image.len() != 3 || image[1] % hp != 0 || image[2] % wp != 0 {
+            return None;
+        }
+        let fields = [(CAMERAS[1], l.wrist_frame), (CAMERAS[0], l.primary_frame)]
+            .into_iter()
+            .filter_map(|(name, frame)| {
+                Some(FieldTokens { field: name.into(), grid: (hp, wp), rows: frame_rows(frame?) })
+            })
+            .collect();
+        Some(TokenMap { stream: Stream::Joint, fields, queries: frame_rows(l.action_frame) })
+    }
+
+    fn block_rows(
+        &self,
+        _branch: usize,
+        h: Hidden,
+        layer: usize,
+        _stream: Stream,
+        active: &Tensor,
+        ctx: &DenoiserContext,
+        cond: &DenoiserCondition,
+    ) -> ModelResult<Hidden> {
+        Ok(self.denoiser.dit().block_rows(layer, h, active, &ctx.dit, cond.dit())?)
+    }
+
+    fn attention_scores(
+        &self,
+        _branch: usize,
+        h: &Hidden,
+        layer: usize,
+        _stream: Stream,
+        queries: &[usize],
+        ctx: &DenoiserContext,
+        cond: &DenoiserCondition,
+    ) -> ModelResult<Option<Vec<f32>>> {
+        let rows: Vec<u32> = queries.iter().map(|&r| r as u32).collect();
+        let rows = Tensor::new(rows.as_slice(), h.get(Stream::Joint)?.device())?;
+        Ok(Some(self.denoiser.dit().attention_to(layer, h, &rows, &ctx.dit, cond.dit())?.to_vec1::<f32>()?))
     }
 
     /// Profile §5: the state in [−1, 1] (scale 1), images in 0..255 (scale 255); at latent

@@ -53,8 +53,8 @@ use wamachine_fastwam::{idm, ActionCondition, ActionStep, FastWam, PrefillCache,
 use wamachine_fastwam::{VideoCondition, VideoStep};
 use wamachine_solver::{SchedulePrecision, Solver};
 use wamachine_stateful::{
-    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation,
-    ScoreInput, StepInput, TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, FieldTokens, ModelError, ModelResult, ModelSpec,
+    Observation, ScoreInput, StepInput, TokenMap, TrackSpec, WamModel,
 };
 use wamachine_vae::WanVae;
 
@@ -531,6 +531,30 @@ impl WamModel for FastWamAdapter {
                 Tensor::from_vec(flat, (n, a), chunk.device()).map_err(ModelError::from)
             }
         }
+    }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((1, 0))
+    }
+
+    /// The video branch's observation tokens: latent frame 0 holds `[primary | wrist]` side by
+    /// side, so each camera owns half of its token columns; the future frames' tokens query.
+    fn token_map(&self, branch: usize) -> Option<TokenMap> {
+        let cfg = self.model.config();
+        let s = &cfg.sizes;
+        let [_, ph, pw] = cfg.video.patch_size;
+        let (hp, wp) = (s.latent_height / ph, s.latent_width / pw);
+        let image = self.spec.observation.iter().find(|f| f.name == "primary")?.shape.clone();
+        if branch != 0 || wp % 2 != 0 || image.len() != 3 || image[1] % hp != 0 || image[2] % (wp / 2) != 0 {
+            return None;
+        }
+        let half = wp / 2;
+        let rows = |offset: usize| (0..hp).flat_map(|i| (0..half).map(move |j| i * wp + offset + j)).collect();
+        let fields = vec![
+            FieldTokens { field: "primary".into(), grid: (hp, half), rows: rows(0) },
+            FieldTokens { field: "wrist".into(), grid: (hp, half), rows: rows(half) },
+        ];
+        Some(TokenMap { stream: Stream::Video, fields, queries: (hp * wp..s.latent_frames * hp * wp).collect() })
     }
 
     fn forecast(

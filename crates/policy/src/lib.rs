@@ -27,6 +27,7 @@
 //! - [`Environment`] / [`run_episode`]: closed-loop episodes on the road; [`SyntheticScene`]
 //!   is a synthetic environment for any model.
 //! - [`dct`]: the block-DCT pixel code of the models trained on the reacher task.
+//! - [`calibrate`]: BAC's update schedules calibrated on an environment's episodes.
 //!
 //! Per-model facts and the choices made where a spec is silent are documented in [`cosmos`],
 //! [`fastwam`] and [`motus`].
@@ -51,6 +52,7 @@
 
 pub mod adapter;
 pub mod build;
+pub mod calibrate;
 pub mod cosmos;
 pub mod dct;
 pub mod episode;

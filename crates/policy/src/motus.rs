@@ -39,8 +39,8 @@ use wamachine_motus::{Condition, Frame0Reset, Motus, MotusInput, StepContext, Te
 use wamachine_qwen3vl::{Processor, Qwen3VL, RgbImage};
 use wamachine_solver::{FlowConfig, FlowEuler, Solver};
 use wamachine_stateful::{
-    BranchSample, BranchSpec, FieldSpec, ModelError, ModelResult, ModelSpec, Observation, ScoreInput, StepInput,
-    TrackSpec, WamModel,
+    BranchSample, BranchSpec, FieldSpec, FieldTokens, ModelError, ModelResult, ModelSpec, Observation, ScoreInput,
+    StepInput, TokenMap, TrackSpec, WamModel,
 };
 use wamachine_vae::WanVae;
 
@@ -321,6 +321,24 @@ impl WamModel for MotusAdapter {
     fn readout(&self, samples: &[BranchSample], _cond: &Condition) -> ModelResult<Tensor> {
         let branch = samples.first().ok_or("no sample")?;
         Ok(branch.tracks[1].squeeze(0)?.to_dtype(DType::F32)?)
+    }
+
+    fn action_track(&self) -> Option<(usize, usize)> {
+        Some((0, 1))
+    }
+
+    /// The video stream's observation tokens (latent frame 0, the `image`); the future frames'
+    /// tokens query.
+    fn token_map(&self, _branch: usize) -> Option<TokenMap> {
+        let shape = &self.spec.branches[0].tracks[0].shape;
+        let [_, ph, pw] = self.model.config().video.patch_size;
+        let (frames, hp, wp) = (shape[2], shape[3] / ph, shape[4] / pw);
+        let image = self.spec.observation.iter().find(|f| f.name == "image")?.shape.clone();
+        if image.len() != 3 || image[1] % hp != 0 || image[2] % wp != 0 {
+            return None;
+        }
+        let fields = vec![FieldTokens { field: "image".into(), grid: (hp, wp), rows: (0..hp * wp).collect() }];
+        Some(TokenMap { stream: Stream::Video, fields, queries: (hp * wp..frames * hp * wp).collect() })
     }
 
     fn forecast(

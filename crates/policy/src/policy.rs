@@ -212,6 +212,11 @@ impl<A: Adapter> WamPolicy<A> {
         self
     }
 
+    /// The base seed of the per-(episode, replan) noise.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
     /// The adapter, with no instruction bound.
     pub fn adapter(&self) -> &A {
         &self.adapter
