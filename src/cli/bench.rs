@@ -35,6 +35,18 @@ pub enum ModeArg {
     /// Native and stateful without Residual Rescaling.
     #[value(name = "no_rr")]
     NoRr,
+    /// Native and RTI-DP (warm-started few-step replans, one action executed per replan).
+    #[value(name = "rti_dp")]
+    RtiDp,
+    /// Native and RTC (real-time chunking: the executing prefix frozen, VJP guidance).
+    Rtc,
+    /// Native and VLA-Cache (static, task-irrelevant observation tokens reused).
+    #[value(name = "vla_cache")]
+    VlaCache,
+    /// Native and BAC (per-layer update schedules).
+    Bac,
+    /// The paper's comparison: native, stateful, rti_dp, rtc, vla_cache and bac side by side.
+    Compare,
 }
 
 impl ModeArg {
@@ -42,10 +54,15 @@ impl ModeArg {
         match self {
             ModeArg::Native => vec![Mode::Native],
             ModeArg::Stateful => vec![Mode::Native, Mode::Stateful],
-            ModeArg::Ablation => Mode::ALL.to_vec(),
+            ModeArg::Ablation => Mode::ABLATION.to_vec(),
+            ModeArg::Compare => Mode::COMPARE.to_vec(),
             ModeArg::NoTr => vec![Mode::Native, Mode::NoTr],
             ModeArg::NoOr => vec![Mode::Native, Mode::NoOr],
             ModeArg::NoRr => vec![Mode::Native, Mode::NoRr],
+            ModeArg::RtiDp => vec![Mode::Native, Mode::RtiDp],
+            ModeArg::Rtc => vec![Mode::Native, Mode::Rtc],
+            ModeArg::VlaCache => vec![Mode::Native, Mode::VlaCache],
+            ModeArg::Bac => vec![Mode::Native, Mode::Bac],
         }
     }
 }

@@ -11,14 +11,19 @@
 //! and the random controller on the same seeds under `baselines`. Beside `modes`: `gates`, the RR
 //! and OR gate evidence per mode (deciles; RR per path and stage), and `paired_vs_native`, each
 //! non-native mode's 2 × 2 success table against native on the same episodes (won, lost,
-//! McNemar's exact p, the success ratio with its 95 % interval).
+//! McNemar's exact p, the success ratio with its 95 % interval), and `costs`: what each mode
+//! spends beside the DiT clock (RTC's VJP time, VLA-Cache's reused token-layers, actions per
+//! replan). `--mode compare` runs the paper's comparison (native, stateful and the four baseline
+//! accelerators); `--plot` draws its speedup-vs-success trade-off.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::str::FromStr;
 
 use anyhow::{anyhow, Context, Result};
 use clap::ValueEnum;
 use serde_json::{json, Map, Value};
+use wamachine_policy::build::ModelId;
 use wamachine_sim::fastwam::FastWamModel;
 use wamachine_sim::paired::{wilson, Paired};
 use wamachine_sim::tiny::eval::{evaluate_mode, EvalOptions, ModeResult, TrainedModel};
@@ -27,8 +32,8 @@ use wamachine_sim::{EpisodeSpec, OpenLoop, PolicyController, RandomController, S
 use wamachine_stateful::{Mode, Profile};
 
 use super::bench::{progress_bar, ModeArg};
-use super::report;
 use super::run::ModeRun;
+use super::{compare, report};
 
 /// Episode split.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -122,6 +127,10 @@ pub struct EvalArgs {
     /// Write the JSON report here (`-`: stdout).
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Write the trade-off plot here (SVG): DiT speedup over native against success, one point
+    /// per mode.
+    #[arg(long, value_name = "FILE")]
+    pub plot: Option<PathBuf>,
 }
 
 /// The shipped model folder: `models/tiny` under the working directory, else the one of
@@ -177,8 +186,11 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
         .load(&dir, &device)
         .with_context(|| format!("loading the {:?} model from {}", args.model, dir.display()))?;
     let profile_path = args.profile.clone().unwrap_or_else(|| dir.join(profile_file));
-    let mut profile =
-        Profile::from_file(&profile_path).with_context(|| format!("profile {}", profile_path.display()))?;
+    // the baseline accelerators' tables the folder's profile lacks: its architecture's
+    let architecture = ModelId::from_str(model_id).map_err(|e| anyhow!("{e}"))?.profile();
+    let mut profile = Profile::from_file(&profile_path)
+        .with_context(|| format!("profile {}", profile_path.display()))?
+        .with_missing_baselines(&architecture.baselines);
     for set in &args.sets {
         profile.apply_override(set).with_context(|| format!("profile override `{set}`"))?;
     }
@@ -246,6 +258,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
             report::paths_line(run),
             r.seconds
         );
+        println!("           {}", compare::costs_line(r));
         if let Some(t) = native.filter(|_| r.mode != "native").and_then(|n| paired(n, r)) {
             let ratio = match (t.ratio(), t.ratio_interval()) {
                 (Some(x), Some(ci)) => {
@@ -300,6 +313,7 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
         .filter_map(|r| Some((r.mode.clone(), paired_json(&paired(native?, r)?))))
         .collect();
     obj.insert("gates".into(), Value::Object(gates));
+    obj.insert("costs".into(), compare::costs_json(&results));
     obj.insert("paired_vs_native".into(), Value::Object(paired_vs_native));
     if !baselines.is_empty() {
         obj.insert("baselines".into(), Value::Object(baselines));
@@ -312,6 +326,11 @@ pub fn run(args: EvalArgs) -> Result<ExitCode> {
             std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
             println!("  JSON: {}", path.display());
         }
+    }
+    if let Some(path) = &args.plot {
+        let title = format!("{model_id} reacher ({label}): {} {} episodes", args.episodes, args.split.as_str());
+        compare::tradeoff_svg(path, &title, &results, &runs)?;
+        println!("  plot: {}", path.display());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -5,6 +5,7 @@
 pub mod act;
 pub mod bench;
 pub mod clock;
+pub mod compare;
 pub mod demo;
 pub mod eval;
 pub mod inspect;
@@ -61,7 +62,8 @@ pub enum Command {
     /// profile §6 metrics and the action RMSE against native.
     #[command(after_help = "Examples:\n  \
         wamachine eval --episodes 200 --mode stateful --json eval.json\n  \
-        wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n\
+        wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n  \
+        wamachine eval --episodes 200 --mode compare --json compare.json --plot compare.svg\n\
         JSON: the bench shape {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{...}} with success_rate in \
         every mode, plus split, first_episode, episodes, seed (and baselines with --baselines).")]
     Eval(eval::EvalArgs),
