@@ -65,7 +65,7 @@ for d in (here, os.path.join(here, "..", ".gpu-train")):
 PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
-cp benches/gpu/run.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv benches/gpu/kprof.py .gpu/
+cp benches/gpu/run.sh benches/gpu/compare.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv benches/gpu/kprof.py .gpu/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
 du -sh .gpu .gpu-train
