@@ -53,7 +53,7 @@ pub enum Command {
         wamachine bench --model cosmos --size tiny --mode ablation --replans 30 --json out.json --plot out.svg\n  \
         wamachine bench --model fastwam --size full --device cuda --dtype bf16 --set or.force=rate:0.835 --set rr.force=rate:0.792\n  \
         wamachine bench --model cosmos --config tests/golden/cosmos/config.json --checkpoint tests/golden/cosmos/checkpoint.pt\n\
-        JSON: {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{native|stateful|no_tr|no_or|no_rr: {replans, gpu_ms_per_replan, gpu_ms_p50, \
+        JSON: {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{native|stateful|no_tr|no_or|no_rr|rti_dp|rtc|vla_cache|bac: {replans, gpu_ms_per_replan, gpu_ms_p50, \
         gpu_ms_p95, o2a_ms, o2a_ms_p50, o2a_ms_p95, r_rr, skip_fraction, r_or, coverage, layer_evals_per_replan, action_rmse_vs_native, \
         success_rate}}} (undefined ratios are null; success_rate is null: the synthetic loop has no task).")]
     Bench(bench::BenchArgs),

@@ -15,7 +15,9 @@
 //!   with the anticipatory prefix on a worker thread;
 //! - [`Profile`]: the per-model numbers (`models/<id>.toml` `[profile]`), validated, overridable;
 //! - [`metrics`]: the per-replan records and the bench/eval mode report;
-//! - [`conformance`]: the checks every model adapter runs on its golden config.
+//! - [`conformance`]: the checks every model adapter runs on its golden config;
+//! - [`baselines`]: the paper's baseline accelerators (RTI-DP, RTC, VLA-Cache, BAC), modes of
+//!   the same engine with the mechanisms off.
 //!
 //! # Usage
 //! ```ignore
