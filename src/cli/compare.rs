@@ -116,23 +116,25 @@ pub fn tradeoff_svg(path: &Path, title: &str, results: &[ModeResult], runs: &[Mo
         x(1.0),
         top + ph
     );
+    // labels beside their points, right of them unless that leaves the plot, moved past the
+    // labels already placed down (about 6.5 px per character, 14 px per line)
+    let mut placed: Vec<(f64, f64, f64)> = Vec::new();
     for (name, sx, rate, lo, hi, c) in &points {
         let color = format!("rgb({},{},{})", c.0, c.1, c.2);
         let (cx, cy) = (x(*sx), y(*rate));
-        let _ = writeln!(
-            svg,
-            r#"<line x1="{cx}" y1="{}" x2="{cx}" y2="{}" stroke="{color}" stroke-width="2"/>"#,
-            y(*lo),
-            y(*hi)
-        );
+        let label = format!("{name} ({sx:.2}×, {:.1} %)", 100.0 * rate);
+        let w = 6.5 * label.chars().count() as f64;
+        let (lx, anchor) = if cx + 9.0 + w > width - right { (cx - 9.0, "end") } else { (cx + 9.0, "start") };
+        let left_edge = if anchor == "end" { lx - w } else { lx };
+        let mut ly = cy - 8.0;
+        while placed.iter().any(|&(a, b, yy)| left_edge < b && a < left_edge + w && (yy - ly).abs() < 14.0) {
+            ly += 14.0;
+        }
+        placed.push((left_edge, left_edge + w, ly));
+        let (lo, hi) = (y(*lo), y(*hi));
+        let _ = writeln!(svg, r#"<line x1="{cx}" y1="{lo}" x2="{cx}" y2="{hi}" stroke="{color}" stroke-width="2"/>"#);
         let _ = writeln!(svg, r#"<circle cx="{cx}" cy="{cy}" r="6" fill="{color}"/>"#);
-        let _ = writeln!(
-            svg,
-            r#"<text x="{}" y="{}" fill="{color}">{name} ({sx:.2}×, {:.1} %)</text>"#,
-            cx + 9.0,
-            cy - 8.0,
-            100.0 * rate
-        );
+        let _ = writeln!(svg, r#"<text x="{lx}" y="{ly}" text-anchor="{anchor}" fill="{color}">{label}</text>"#);
     }
     svg.push_str("</svg>\n");
     std::fs::write(path, svg).with_context(|| format!("writing {}", path.display()))
