@@ -17,7 +17,7 @@ use crate::model::{Observation, TokenMap, WamModel};
 /// What VLA-Cache keeps between replans and steps.
 #[derive(Default)]
 pub(super) struct VlaState {
-    /// Per branch: the rows of the tokens reused this replan (ascending).
+    /// Per branch: the rows of the tokens reused this replan.
     reused: Vec<Vec<u32>>,
     /// Per branch: the positions of those tokens among the observation rows.
     positions: Vec<Vec<u32>>,
@@ -108,7 +108,9 @@ impl<M: WamModel> Engine<M> {
         let device = self.model.spec().device.clone();
         let index = |v: &[u32]| Tensor::new(v, &device).during("row index");
         let n = h0.get(map.stream).and_then(flat).and_then(|t| t.dim(1)).during("token stream")?;
-        let active: Vec<u32> = (0..n as u32).filter(|r| reused.binary_search(r).is_err()).collect();
+        let mut is_reused = vec![false; n];
+        reused.iter().for_each(|&r| is_reused[r as usize] = true);
+        let active: Vec<u32> = (0..n as u32).filter(|&r| !is_reused[r as usize]).collect();
         let (active_t, obs_t) = (index(&active)?, index(&obs_rows)?);
         let positions = index(&self.vla.positions.get(b).cloned().unwrap_or_default())?;
         let order = index(&splice_order(n, &reused))?;
