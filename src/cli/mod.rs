@@ -5,6 +5,7 @@
 pub mod act;
 pub mod bench;
 pub mod clock;
+pub mod compare;
 pub mod demo;
 pub mod eval;
 pub mod inspect;
@@ -52,7 +53,7 @@ pub enum Command {
         wamachine bench --model cosmos --size tiny --mode ablation --replans 30 --json out.json --plot out.svg\n  \
         wamachine bench --model fastwam --size full --device cuda --dtype bf16 --set or.force=rate:0.835 --set rr.force=rate:0.792\n  \
         wamachine bench --model cosmos --config tests/golden/cosmos/config.json --checkpoint tests/golden/cosmos/checkpoint.pt\n\
-        JSON: {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{native|stateful|no_tr|no_or|no_rr: {replans, gpu_ms_per_replan, gpu_ms_p50, \
+        JSON: {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{native|stateful|no_tr|no_or|no_rr|rti_dp|rtc|vla_cache|bac: {replans, gpu_ms_per_replan, gpu_ms_p50, \
         gpu_ms_p95, o2a_ms, o2a_ms_p50, o2a_ms_p95, r_rr, skip_fraction, r_or, coverage, layer_evals_per_replan, action_rmse_vs_native, \
         success_rate}}} (undefined ratios are null; success_rate is null: the synthetic loop has no task).")]
     Bench(bench::BenchArgs),
@@ -61,7 +62,8 @@ pub enum Command {
     /// profile §6 metrics and the action RMSE against native.
     #[command(after_help = "Examples:\n  \
         wamachine eval --episodes 200 --mode stateful --json eval.json\n  \
-        wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n\
+        wamachine eval --episodes 50 --mode ablation --split train --set rr.gamma_cos=0.99 --baselines\n  \
+        wamachine eval --episodes 200 --mode compare --json compare.json --plot compare.svg\n\
         JSON: the bench shape {\"model\",\"size\",\"device\",\"dtype\",\"card\",\"modes\":{...}} with success_rate in \
         every mode, plus split, first_episode, episodes, seed (and baselines with --baselines).")]
     Eval(eval::EvalArgs),

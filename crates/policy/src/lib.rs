@@ -28,6 +28,7 @@
 //!   is a synthetic environment for any model.
 //! - [`dct`]: the block-DCT pixel code of the models trained on the reacher task, and
 //!   [`latent_vlm`], what stands in for Qwen3-VL on Motus's DCT road.
+//! - [`calibrate`]: BAC\'s update schedules calibrated on an environment\'s episodes.
 //!
 //! Per-model facts and the choices made where a spec is silent are documented in [`cosmos`],
 //! [`fastwam`] and [`motus`].
@@ -52,6 +53,7 @@
 
 pub mod adapter;
 pub mod build;
+pub mod calibrate;
 pub mod cosmos;
 pub mod dct;
 pub mod episode;

@@ -14,6 +14,8 @@ use wamachine_sim::{raw_observation, EpisodeSpec, Expert, SimEnv, Split, TaskCon
 use wamachine_stateful::{BranchSample, Profile, WamModel};
 
 const PROFILE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny/tiny.toml");
+/// BAC's schedule of the 4-block model the tests build (the shipped profile's is for 8 blocks).
+const FOUR_LAYER_BAC: &str = "baselines.bac.branch.joint.schedule=[[0, 3, 4], [0, 3, 4], [0, 3, 4], [0, 3, 4]]";
 
 fn small() -> (TaskConfig, TinyModel) {
     let task = TaskConfig::reacher();
@@ -83,6 +85,7 @@ fn all_rejecting_road_equals_the_native_sampler() {
     profile
         .apply_overrides([
             "branch.joint.split={ q = 1, s = 2, e = 3, L = 4 }",
+            FOUR_LAYER_BAC,
             "mechanisms.tr=false",
             "or.force=reject",
             "rr.force=reject",
@@ -141,7 +144,7 @@ fn forecast_of_a_training_target_is_the_future_observation() {
     }
     // the policy acts on the raw observation: one chunk of the task's length
     let mut profile = Profile::from_file(PROFILE).unwrap();
-    profile.apply_override("branch.joint.split={ q = 1, s = 2, e = 3, L = 4 }").unwrap();
+    profile.apply_overrides(["branch.joint.split={ q = 1, s = 2, e = 3, L = 4 }", FOUR_LAYER_BAC]).unwrap();
     let mut policy = model.policy(profile, 195).unwrap();
     policy.reset(instruction).unwrap();
     let chunk = policy.act(&raw_observation(&s.observation)).unwrap();

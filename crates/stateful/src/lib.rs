@@ -15,7 +15,9 @@
 //!   with the anticipatory prefix on a worker thread;
 //! - [`Profile`]: the per-model numbers (`models/<id>.toml` `[profile]`), validated, overridable;
 //! - [`metrics`]: the per-replan records and the bench/eval mode report;
-//! - [`conformance`]: the checks every model adapter runs on its golden config.
+//! - [`conformance`]: the checks every model adapter runs on its golden config;
+//! - [`baselines`]: the paper's baseline accelerators (RTI-DP, RTC, VLA-Cache, BAC), modes of
+//!   the same engine with the mechanisms off.
 //!
 //! # Usage
 //! ```ignore
@@ -61,6 +63,7 @@
 //!   runs the prefix inside `anticipate`, outside the O2A window (as the concurrent worker does
 //!   while the actions execute).
 
+pub mod baselines;
 pub mod conformance;
 pub mod engine;
 pub mod episode;
@@ -76,6 +79,7 @@ pub mod safety;
 pub mod synthetic;
 pub mod trajectory_remap;
 
+pub use baselines::Method;
 pub use engine::{bind_profile, ActionChunk, Engine, ReplanOutput};
 pub use episode::{Episode, EpisodeConfig, Execution, Forecast, ObservationSource, Recording, SourceStep};
 pub use error::{EngineError, ModelError, ModelResult, Result};
@@ -88,8 +92,8 @@ pub use metrics::{
     SpanClock, SpanKind, SpanTimes, WallClock,
 };
 pub use model::{
-    score_every_field, BranchSample, BranchSpec, FieldSpec, ModelSpec, Observation, ScoreInput, StepInput, TrackInput,
-    TrackSpec, WamModel,
+    score_every_field, BranchSample, BranchSpec, FieldSpec, FieldTokens, ModelSpec, Observation, ScoreInput, StepInput,
+    TokenMap, TrackInput, TrackSpec, WamModel,
 };
 pub use profile::{GateForce, Mechanisms, Mode, Profile, ProfileError};
 #[cfg(feature = "faults")]
