@@ -57,9 +57,9 @@ import json, sys
 curve = json.load(open(sys.argv[1]))[-1]["curve"]
 per_step = (curve[-1]["seconds"] - curve[-2]["seconds"]) / (curve[-1]["step"] - curve[-2]["step"])
 left, cap = float(sys.argv[2]), json.loads(sys.argv[3]).get("max_steps", 10**9)
-usable = left - 75                  # demonstrations of the recipe's episodes, loading, saving
-steps = min(cap, int(usable / (per_step * 1.1)) // 100 * 100)
-print(max(steps, 100), int(left - 25), f"{per_step:.3f}")
+usable = left - 40                  # demonstrations of the recipe's episodes, loading, saving
+steps = min(cap, int(usable / (per_step * 1.05)) // 25 * 25)
+print(max(steps, 25), int(left - 15), f"{per_step:.3f}")
 PY
 ) || { echo "== $n: smoke run failed (see $n-smoke.log)"; tail -5 "$OUT/$n-smoke.log"; continue; }
   echo "== $n: ${per_step} s per step beside the others; ${left} s left -> ${steps} steps (max_seconds ${max_s})"
