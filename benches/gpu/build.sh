@@ -45,9 +45,13 @@ cp "$CUPTI/lib/libcupti.so.13" /tmp/wam-pack/
 rm -rf .gpu .gpu-train && mkdir -p .gpu .gpu-train
 for d in /.gpu/ /.gpu-train/; do grep -qxF "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
 for f in /tmp/wam-pack/*; do
-  dst=.gpu; case "$(basename "$f")" in train-*) dst=.gpu-train ;; esac
-  xz -T2 -6 -c "$f" > "$dst/$(basename "$f").xz"
+  case "$(basename "$f")" in train-*) continue ;; esac
+  xz -T2 -6 -c "$f" > ".gpu/$(basename "$f").xz"
 done
+# the three trainers share most of their bytes (candle's kernels): one single-threaded xz stream with
+# a dictionary larger than a trainer holds them in 7 MB instead of 3 × 6.5 MB, which leaves room in
+# a call for the init weights of three models
+(cd /tmp/wam-pack && tar -cf - train-* | xz -T1 -6 --lzma2=preset=6,dict=160MiB > "$OLDPWD/.gpu-train/trainers.tar.xz")
 # .gpu-train/ also holds what train.sh and train-profile.sh need, so that they run with that
 # folder alone
 for f in libkernelprof.so libcupti.so.13; do xz -T2 -6 -c "/tmp/wam-pack/$f" > ".gpu-train/$f.xz"; done
@@ -57,11 +61,14 @@ cat > .gpu/unpack.sh <<'UNPACK'
 set -e
 here="$(cd "$(dirname "$0")" && pwd)"; mkdir -p /tmp/gpu-bin
 python3 - "$here" <<'PY'
-import lzma, os, sys
+import lzma, os, sys, tarfile
 here = sys.argv[1]
 for d in sorted({os.path.realpath(here), os.path.realpath(os.path.join(here, "..", ".gpu-train"))}):
     for n in sorted(os.listdir(d)) if os.path.isdir(d) else []:
-        if n.endswith(".xz"):
+        if n.endswith(".tar.xz"):
+            with tarfile.open(os.path.join(d, n), "r:xz") as bundle:
+                bundle.extractall("/tmp/gpu-bin")
+        elif n.endswith(".xz"):
             dst = os.path.join("/tmp/gpu-bin", n[:-3])
             with lzma.open(os.path.join(d, n)) as src, open(dst, "wb") as out:
                 out.write(src.read())

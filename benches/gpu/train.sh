@@ -15,6 +15,9 @@
 #      at most the recipe's own `max_steps` field if the TSV's JSON has one — a field of this
 #      script, removed before the JSON reaches train-tiny); the step count actually run lands in
 #      its train.json, and max_seconds stops it (the report says so) if the estimate was wrong.
+# TRAIN_MPS=1 runs them through an MPS server (one shared context: the kernels of the runs overlap
+# on the card instead of time-slicing it; a probe falls back to time-slicing if the server does not
+# serve).
 # TRAIN_BIN / TRAIN_DEVICE point it at another folder of the trainers / device (a dry run on the CPU).
 # Output: $OUT/train-log.txt and $OUT/models.tar.part-* holding NAME/{weights.safetensors,config.json,
 # train.json}, NAME.log and NAME-smoke.log of every run.
@@ -29,6 +32,18 @@ bash "$here/unpack.sh"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
 echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo none); date: $(date -u +%FT%TZ)"
 BIN="${TRAIN_BIN:-/tmp/gpu-bin}"; DEVICE="${TRAIN_DEVICE:-cuda}"
+if [ "${TRAIN_MPS:-0}" = 1 ]; then
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps-pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps-log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  if nvidia-cuda-mps-control -d && python3 -c "import ctypes; c = ctypes.CDLL('libcuda.so.1'); d, x = ctypes.c_int(), ctypes.c_void_p()
+assert c.cuInit(0) == 0 and c.cuDeviceGet(ctypes.byref(d), 0) == 0 and c.cuDevicePrimaryCtxRetain(ctypes.byref(x), d) == 0 and c.cuCtxSetCurrent(x) == 0"; then
+    trap 'echo quit | nvidia-cuda-mps-control' EXIT
+    echo "== MPS server on: the runs share one context"
+  else
+    echo quit | nvidia-cuda-mps-control 2>/dev/null; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+    echo "== no MPS server (see above): the runs time-slice the card"; cat /tmp/mps-log/control.log 2>/dev/null | tail -5
+  fi
+fi
 # merge JSON_A JSON_B: B's fields over A's, without the script's own max_steps
 merge() { python3 -c "import json,sys; a=json.loads(sys.argv[1]); a.update(json.loads(sys.argv[2])); a.pop('max_steps',None); print(json.dumps(a))" "$1" "$2"; }
 names=(); sizes=(); trains=(); extras=(); bins=(); smokes=()
