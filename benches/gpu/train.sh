@@ -18,6 +18,9 @@
 # TRAIN_MPS=1 runs them through an MPS server (one shared context: the kernels of the runs overlap
 # on the card instead of time-slicing it; a probe falls back to time-slicing if the server does not
 # serve).
+# TRAIN_BESIDE="COMMAND" runs COMMAND (e.g. a `wamachine eval --device cuda` of the previous
+# stage's weights) beside the training runs, after the MPS server is up; its output goes to
+# $OUT/beside.log, and the script waits for it before packing (bound it with `timeout`).
 # TRAIN_BIN / TRAIN_DEVICE point it at another folder of the trainers / device (a dry run on the CPU).
 # Output: $OUT/train-log.txt and $OUT/models.tar.part-* holding NAME/{weights.safetensors,config.json,
 # train.json}, NAME.log and NAME-smoke.log of every run.
@@ -55,6 +58,11 @@ while IFS=$'\t' read -r name size train extra bin; do
   if [ "$bin" = train-tiny ]; then sizes+=("--tiny $size"); else sizes+=("--spec $size"); fi
 done < "$RUNS"
 echo "== ${#names[@]} runs: ${names[*]}"
+beside=""
+if [ -n "${TRAIN_BESIDE:-}" ]; then
+  bash -c "$TRAIN_BESIDE" > "$OUT/beside.log" 2>&1 &
+  beside=$!; echo "== beside the runs: $TRAIN_BESIDE"
+fi
 for i in "${!names[@]}"; do
   # shellcheck disable=SC2086
   TRAIN_PROFILE=1 "${bins[$i]}" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
@@ -86,6 +94,7 @@ done
 for p in "${pids[@]}"; do
   wait "${p%%:*}"; echo "== ${p#*:}: rc=$?; $(tail -1 "$OUT/${p#*:}.log")"
 done
+if [ -n "$beside" ]; then wait "$beside"; echo "== beside: rc=$?; $(tail -1 "$OUT/beside.log")"; fi
 # a call returns at most 8 files of at most 16 MiB: everything but this log goes back as one tar
 # in 15 MiB pieces (cat models.tar.part-* | tar -x)
 (cd "$OUT" && tar -cf - --exclude=train-log.txt --exclude='models.tar.part-*' -- * | split -b 15M - models.tar.part- \
