@@ -1,8 +1,9 @@
 //! The optimisation pieces every trainer of the task shares (candle autograd): the learning-rate
 //! schedule, the weight initialisation by rule, AdamW with and without weight decay, global
 //! gradient-norm clipping, the exponential moving average of the weights, the training loop
-//! that drives them ([`optimize`]), a model folder's training log ([`read_log`]), and a recipe's
-//! fields overridden from JSON (the trainers' `--train` and size flags).
+//! that drives them ([`optimize`]), the recipe every trainer declares ([`Recipe`], `recipe!`), a
+//! model folder's training log ([`read_log`]), and a recipe's fields overridden from JSON (the
+//! trainers' `--train` and size flags).
 
 use std::time::Instant;
 
@@ -233,6 +234,75 @@ pub struct Optimization {
     /// Stop after this long (measured from the trainer's start).
     pub max_seconds: Option<f64>,
 }
+
+/// A trainer's recipe, its `--train` object: the fields every recipe has ([`recipe!`]) and the
+/// model's own.
+pub trait Recipe: Clone + std::fmt::Debug + serde::Serialize + serde::de::DeserializeOwned {
+    /// The loop's optimisation settings.
+    fn optimization(&self) -> Optimization;
+    /// Starts training from the weights file `weights` (the recipe's `init`).
+    fn continue_from(&mut self, weights: &std::path::Path);
+}
+
+/// Declares a [`Recipe`]: the struct of the model's own fields (as written) amid the fields
+/// every recipe has — the demonstration episodes, the batch, the optimisation of
+/// [`Optimization`], the seed and the weights to start from — read from one flat JSON object
+/// that refuses unknown fields.
+macro_rules! recipe {
+    ($(#[$meta:meta])* pub struct $name:ident { $($(#[$field_meta:meta])* pub $field:ident: $ty:ty,)* }) => {
+        $(#[$meta])*
+        #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct $name {
+            /// Demonstration episodes: train-split episodes `0..episodes`.
+            pub episodes: u64,
+            pub steps: usize,
+            pub batch: usize,
+            /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
+            pub lr: f64,
+            pub min_lr: f64,
+            pub warmup: usize,
+            pub weight_decay: f64,
+            /// Global gradient-norm clip.
+            pub grad_clip: f64,
+            $($(#[$field_meta])* pub $field: $ty,)*
+            /// Seed of the initialisation, batch order, σ and ε draws.
+            pub seed: u64,
+            /// Steps between loss-curve points.
+            pub log_every: usize,
+            /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
+            pub ema_decay: f64,
+            /// Stop early (and say so in the report) once training has run this long.
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub max_seconds: Option<f64>,
+            /// Start from these weights (a `weights.safetensors` of the same size) instead of the
+            /// initialisation; the optimizer state starts fresh.
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub init: Option<String>,
+        }
+
+        impl $crate::training::Recipe for $name {
+            fn optimization(&self) -> $crate::training::Optimization {
+                $crate::training::Optimization {
+                    steps: self.steps,
+                    lr: self.lr,
+                    min_lr: self.min_lr,
+                    warmup: self.warmup,
+                    weight_decay: self.weight_decay,
+                    grad_clip: self.grad_clip,
+                    ema_decay: self.ema_decay,
+                    log_every: self.log_every,
+                    max_seconds: self.max_seconds,
+                }
+            }
+
+            fn continue_from(&mut self, weights: &std::path::Path) {
+                self.init = Some(weights.display().to_string());
+            }
+        }
+    };
+}
+pub(crate) use recipe;
 
 /// One step's losses: `loss` is minimised, the `logged` scalars are averaged into the curve.
 pub struct StepLosses<const N: usize> {
@@ -547,19 +617,79 @@ mod tests {
 
     #[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
     #[serde(deny_unknown_fields)]
-    struct Recipe {
+    struct Fields {
         steps: usize,
         lr: f64,
     }
 
     #[test]
     fn json_overrides_replace_named_fields_and_refuse_bad_ones() {
-        let base = || Recipe { steps: 10, lr: 0.5 };
+        let base = || Fields { steps: 10, lr: 0.5 };
         assert_eq!(with_json_overrides(base(), None, "--train"), Ok(base()));
-        assert_eq!(with_json_overrides(base(), Some(r#"{"steps": 3}"#), "--train"), Ok(Recipe { steps: 3, lr: 0.5 }));
+        assert_eq!(with_json_overrides(base(), Some(r#"{"steps": 3}"#), "--train"), Ok(Fields { steps: 3, lr: 0.5 }));
         for bad in [r#"{"step": 3}"#, r#"{"steps": "3"}"#, "[1]", "{"] {
             let e = with_json_overrides(base(), Some(bad), "--train").unwrap_err();
             assert!(e.starts_with("--train: "), "{bad}: {e}");
         }
+    }
+
+    recipe! {
+        /// A recipe with a field of its own.
+        pub struct Shifted {
+            /// The model's own field.
+            pub shift: f64,
+        }
+    }
+
+    #[test]
+    fn a_recipe_is_one_flat_object_of_the_shared_and_its_own_fields() {
+        let recipe = Shifted {
+            episodes: 4,
+            steps: 10,
+            batch: 2,
+            lr: 0.5,
+            min_lr: 0.1,
+            warmup: 1,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            shift: 3.0,
+            seed: 7,
+            log_every: 5,
+            ema_decay: 0.9,
+            max_seconds: None,
+            init: None,
+        };
+        let json = r#"{"episodes":4,"steps":10,"batch":2,"lr":0.5,"min_lr":0.1,"warmup":1,"weight_decay":0.01,"grad_clip":1.0,"shift":3.0,"seed":7,"log_every":5,"ema_decay":0.9}"#;
+        assert_eq!(serde_json::to_string(&recipe).unwrap(), json);
+        let want = Optimization {
+            steps: 10,
+            lr: 0.5,
+            min_lr: 0.1,
+            warmup: 1,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            ema_decay: 0.9,
+            log_every: 5,
+            max_seconds: None,
+        };
+        assert_eq!(recipe.optimization(), want);
+        let mut continued = with_json_overrides(recipe, Some(r#"{"shift": 2, "max_seconds": 60}"#), "--train").unwrap();
+        assert_eq!((continued.shift, continued.optimization().max_seconds), (2.0, Some(60.0)));
+        continued.continue_from(std::path::Path::new("prev/weights.safetensors"));
+        assert_eq!(continued.init.as_deref(), Some("prev/weights.safetensors"));
+    }
+
+    #[test]
+    fn every_trainers_recipe_refuses_an_unknown_field_by_name() {
+        fn refused<R: Recipe>(recipe: R, own: &str) {
+            let e = with_json_overrides(recipe, Some(r#"{"step": 3}"#), "--train").unwrap_err();
+            let shared = "`episodes`, `steps`, `batch`, `lr`, `min_lr`, `warmup`, `weight_decay`, `grad_clip`";
+            let want = format!("--train: unknown field `step`, expected one of {shared}, {own}, `seed`, `log_every`");
+            assert!(e.starts_with(&want), "{e}");
+        }
+        refused(crate::tiny::TrainConfig::shipped(), "`log_sigma_mean`, `log_sigma_std`, `sigma_lo`, `sigma_hi`");
+        refused(crate::fastwam::TrainConfig::shipped(), "`stats_episodes`, `train_shift`, `action_weight`");
+        let motus = "`stats_episodes`, `train_shift`, `train_timesteps`, `video_weight`, `action_weight`";
+        refused(crate::motus::TrainConfig::shipped(), motus);
     }
 }

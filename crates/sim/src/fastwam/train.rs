@@ -33,41 +33,18 @@ use crate::clips::{ClipBatch, Demonstrations};
 use crate::config::TaskConfig;
 use crate::fastwam::spec::FastWamSpec;
 use crate::tiny::train::TrainError;
-use crate::training::{self, Init, Optimization, StepLosses};
+use crate::training::{self, recipe, Init, Recipe, StepLosses};
 
-/// Settings of a training run.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainConfig {
-    /// Demonstration episodes: train-split episodes `0..episodes`.
-    pub episodes: u64,
-    /// Episodes `0..stats_episodes` whose frames fit the latent standardisation.
-    pub stats_episodes: u64,
-    pub steps: usize,
-    pub batch: usize,
-    /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
-    pub lr: f64,
-    pub min_lr: f64,
-    pub warmup: usize,
-    pub weight_decay: f64,
-    /// Global gradient-norm clip.
-    pub grad_clip: f64,
-    /// Shift s of the training σ map.
-    pub train_shift: f64,
-    /// Weight of the action loss against the video loss.
-    pub action_weight: f64,
-    /// Seed of the initialisation, batch order, σ and ε draws.
-    pub seed: u64,
-    /// Steps between loss-curve points.
-    pub log_every: usize,
-    /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
-    pub ema_decay: f64,
-    /// Stop early (and say so in the report) once training has run this long.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub max_seconds: Option<f64>,
-    /// Start from these weights (a `weights.safetensors` of the same size); fresh optimizer.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init: Option<String>,
+recipe! {
+    /// Settings of a training run.
+    pub struct TrainConfig {
+        /// Episodes `0..stats_episodes` whose frames fit the latent standardisation.
+        pub stats_episodes: u64,
+        /// Shift s of the training σ map.
+        pub train_shift: f64,
+        /// Weight of the action loss against the video loss.
+        pub action_weight: f64,
+    }
 }
 
 impl TrainConfig {
@@ -101,21 +78,6 @@ impl TrainConfig {
             return Err(TrainError::Invalid(format!("train_shift {} must be finite and > 0", self.train_shift)));
         }
         Ok(())
-    }
-
-    /// The loop's optimisation settings.
-    fn optimization(&self) -> Optimization {
-        Optimization {
-            steps: self.steps,
-            lr: self.lr,
-            min_lr: self.min_lr,
-            warmup: self.warmup,
-            weight_decay: self.weight_decay,
-            grad_clip: self.grad_clip,
-            ema_decay: self.ema_decay,
-            log_every: self.log_every,
-            max_seconds: self.max_seconds,
-        }
     }
 
     /// `σ = s·u / (1 + (s − 1)·u)` of a uniform `u`.

@@ -26,44 +26,20 @@ use crate::controller::{Expert, SimError};
 use crate::demo::{demonstrations, DemoConfig, Sample};
 use crate::render::Frame;
 use crate::tiny::spec::TinySpec;
-use crate::training::{self, Init, Optimization, StepLosses};
+use crate::training::{self, recipe, Init, Recipe, StepLosses};
 use crate::world::{EpisodeSpec, Split, TaskObservation, CONTEXT_DIM, CONTEXT_TOKENS};
 use wamachine_policy::dct::{DctCodec, LatentStats};
 
-/// Settings of a training run.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainConfig {
-    /// Demonstration episodes: train-split episodes `0..episodes`.
-    pub episodes: u64,
-    pub steps: usize,
-    pub batch: usize,
-    /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
-    pub lr: f64,
-    pub min_lr: f64,
-    pub warmup: usize,
-    pub weight_decay: f64,
-    /// Global gradient-norm clip.
-    pub grad_clip: f64,
-    /// μ and s of `ln σ`.
-    pub log_sigma_mean: f64,
-    pub log_sigma_std: f64,
-    /// σ clamp.
-    pub sigma_lo: f64,
-    pub sigma_hi: f64,
-    /// Seed of the batch order, σ and ε draws.
-    pub seed: u64,
-    /// Steps between loss-curve points.
-    pub log_every: usize,
-    /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
-    pub ema_decay: f64,
-    /// Stop early (and say so in the report) once training has run this long.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub max_seconds: Option<f64>,
-    /// Start from these weights (a `weights.safetensors` of the same size) instead of the
-    /// initialisation; the optimizer state starts fresh.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init: Option<String>,
+recipe! {
+    /// Settings of a training run.
+    pub struct TrainConfig {
+        /// μ and s of `ln σ`.
+        pub log_sigma_mean: f64,
+        pub log_sigma_std: f64,
+        /// σ clamp.
+        pub sigma_lo: f64,
+        pub sigma_hi: f64,
+    }
 }
 
 /// Stages of the shipped recipe ([`TrainConfig::shipped_stage`]).
@@ -112,21 +88,6 @@ impl TrainConfig {
             4 => Some(Self { episodes: 20_000, batch: 128, ..continued(2000, 3e-4, 1e-5, 200, 3) }),
             5 => Some(Self { episodes: 20_000, ..continued(3000, 1.5e-4, 5e-6, 100, 4) }),
             _ => None,
-        }
-    }
-
-    /// The loop's optimisation settings.
-    fn optimization(&self) -> Optimization {
-        Optimization {
-            steps: self.steps,
-            lr: self.lr,
-            min_lr: self.min_lr,
-            warmup: self.warmup,
-            weight_decay: self.weight_decay,
-            grad_clip: self.grad_clip,
-            ema_decay: self.ema_decay,
-            log_every: self.log_every,
-            max_seconds: self.max_seconds,
         }
     }
 }
