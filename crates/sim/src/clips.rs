@@ -13,7 +13,8 @@
 //! with the two cameras side by side (`[primary | wrist]`), and draws [`ClipBatch`]es of clips.
 
 use candle_core::{Device, Tensor};
-use wamachine_policy::dct::{DctImageCode, LatentStats};
+use wamachine_policy::dct::{dct_terms, DctImageCode, LatentStats};
+use wamachine_policy::PolicyError;
 
 use crate::config::TaskConfig;
 use crate::controller::{full_chunk, Controller, EpisodeOutcome, Expert, SimError};
@@ -112,6 +113,62 @@ pub struct ClipLayout {
     pub stride: usize,
 }
 
+impl ClipLayout {
+    /// Latent channels: three colours × the kept DCT terms.
+    pub fn latent_channels(&self) -> usize {
+        3 * dct_terms(self.dct_max_order)
+    }
+
+    /// Latent video frames: the observation and one every `stride` steps of the horizon,
+    /// `1 + horizon / stride`.
+    pub fn latent_frames(&self) -> usize {
+        1 + self.horizon / self.stride.max(1)
+    }
+
+    /// The latent grid `(frames, height, width)` of a clip's video on `task`: an `S×S` camera
+    /// becomes an `S/f × S/f` latent, the two cameras side by side `S/f × 2S/f`.
+    pub fn latent_grid(&self, task: &TaskConfig) -> (usize, usize, usize) {
+        let side = task.image_size / self.block.max(1);
+        (self.latent_frames(), side, 2 * side)
+    }
+
+    /// The image code of `task`'s frames under the latent standardisation `stats`.
+    pub fn image_code(&self, task: &TaskConfig, stats: LatentStats) -> Result<DctImageCode, PolicyError> {
+        DctImageCode::new(self.block, self.dct_max_order, task.image_size, stats)
+    }
+
+    /// Checks the layout against the task: the DCT block against the image (an even latent side
+    /// for the patch 2), and the clips (the executed `task.chunk` actions end on a video frame and
+    /// leave actions to predict). The errors name the fields of the specs that hold the layout
+    /// (`block`, `dct_max_order`, `action_horizon`, `frame_stride`).
+    pub fn validate(&self, task: &TaskConfig) -> Result<(), String> {
+        let f = self.block;
+        if f == 0 || !task.image_size.is_multiple_of(f) || !(task.image_size / f).is_multiple_of(2) {
+            return Err(format!(
+                "block {f} must divide image_size {} into an even latent side (patch 2)",
+                task.image_size
+            ));
+        }
+        if self.dct_max_order > 2 * (f - 1) || dct_terms(self.dct_max_order) > f * f {
+            return Err(format!("dct_max_order {} does not fit an {f}×{f} block", self.dct_max_order));
+        }
+        let (horizon, stride) = (self.horizon, self.stride);
+        if stride == 0 || !horizon.is_multiple_of(stride) || !task.chunk.is_multiple_of(stride) {
+            return Err(format!(
+                "frame_stride {stride} must divide action_horizon {horizon} and the executed chunk {}",
+                task.chunk
+            ));
+        }
+        if horizon < task.chunk {
+            return Err(format!(
+                "action_horizon {horizon} is shorter than the {} actions executed per replan",
+                task.chunk
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// A batch of clips: video latents `[B, C, T, H, W]` (frame 0 the observation), the goal's text
 /// context `[B, M, Dc]`, the proprio at the clip's start `[B, P]`, actions `[B, horizon, A]`.
 pub struct ClipBatch {
@@ -175,8 +232,7 @@ impl Demonstrations {
         }
         let stats = LatentStats::fit(layout.block, layout.dct_max_order, task.image_size, &images);
         drop(images);
-        let code = DctImageCode::new(layout.block, layout.dct_max_order, task.image_size, stats)
-            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        let code = layout.image_code(task, stats).map_err(|e| TrainError::Invalid(e.to_string()))?;
         let (mut data, mut clips, mut successes) = (Vec::new(), Vec::new(), 0usize);
         for i in 0..episodes {
             let ep = record(i)?;
@@ -209,7 +265,7 @@ impl Demonstrations {
     /// The batch of clips `picks` (episode, start step).
     pub fn batch(&self, picks: &[(usize, usize)], device: &Device) -> candle_core::Result<ClipBatch> {
         let (c, side) = (self.code.channels(), self.code.latent_side());
-        let (t, hw, horizon) = (1 + self.layout.horizon / self.layout.stride, 2 * side * side, self.layout.horizon);
+        let (t, hw, horizon) = (self.layout.latent_frames(), 2 * side * side, self.layout.horizon);
         let (mut video, mut text, mut proprio, mut actions) = (Vec::new(), Vec::new(), Vec::new(), Vec::<f32>::new());
         for &(e, start) in picks {
             let ep = &self.episodes[e];

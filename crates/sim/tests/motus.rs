@@ -109,7 +109,7 @@ fn training_lowers_both_losses_and_the_folder_round_trips() {
 /// state.
 fn random_input(cfg: &wamachine_motus::Config) -> [Tensor; 5] {
     let d = &Device::Cpu;
-    let (t, h, w) = shallow(4).latent_grid(&TaskConfig::reacher());
+    let (t, h, w) = shallow(4).clip_layout().latent_grid(&TaskConfig::reacher());
     [
         Tensor::randn(0f32, 1.0, (1, cfg.video.in_dim, t, h, w), d).unwrap(),
         Tensor::randn(0f32, 1.0, (1, cfg.action.num_actions, cfg.action.action_dim), d).unwrap(),
@@ -313,7 +313,7 @@ fn bad_input_is_refused_with_a_clear_error() {
     // a DCT code of another latent grid does not fit the model's video track
     let code = DctImageCode::new(4, 2, 32, LatentStats::identity(18)).unwrap();
     let dct = MotusDct { code: Arc::new(code), vlm: Arc::new(model.vlm().clone()), replan_steps: 8, video_ratio: 4 };
-    let (f, h, w) = shallow(4).latent_grid(&task);
+    let (f, h, w) = shallow(4).clip_layout().latent_grid(&task);
     let err = MotusAdapter::new(model.model().clone(), (f, h, w), 10, [3, 32, 32]).with_dct(dct).err().unwrap();
     assert!(err.to_string().contains("18 × 8 × 16 latents, the DiT expects 18 × 4 × 8"), "{err}");
 }
@@ -334,7 +334,7 @@ fn randomized(spec: &MotusSpec, seed: u64) -> Trainable {
 /// Two random clips of `spec`'s sizes and their noise: (batch, ε of the video, ε of the actions).
 fn random_batch(spec: &MotusSpec, task: &TaskConfig) -> (ClipBatch, Tensor, Tensor) {
     let (cfg, d) = (spec.motus_config(), &Device::Cpu);
-    let (t, h, w) = spec.latent_grid(task);
+    let (t, h, w) = spec.clip_layout().latent_grid(task);
     let video_shape = (2, cfg.video.in_dim, t, h, w);
     let batch = ClipBatch {
         video: Tensor::randn(0f32, 1.0, video_shape, d).unwrap(),

@@ -59,8 +59,7 @@ pub struct FastWamModel {
 
 impl FastWamModel {
     pub fn new(model: FastWam, file: FastWamFile) -> Result<Self, PolicyError> {
-        let s = &file.fastwam;
-        let code = DctImageCode::new(s.block, s.dct_max_order, file.task.image_size, file.stats.clone())?;
+        let code = file.fastwam.clip_layout().image_code(&file.task, file.stats.clone())?;
         Ok(Self { model, code: Arc::new(code), file })
     }
 

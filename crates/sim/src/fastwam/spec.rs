@@ -6,7 +6,6 @@ use wamachine_fastwam::{ActionConfig, Config, SamplerConfig, Sizes, VideoConfig}
 use crate::clips::ClipLayout;
 use crate::config::TaskConfig;
 use crate::world::{ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS, PROPRIO_DIM};
-use wamachine_policy::dct::dct_terms;
 
 /// Architecture and layout hyper-parameters (everything else is Fast-WAM-IDM's: patch (1, 2, 2),
 /// eps 1e-6, 10 sampler steps, shift 5 in both branches).
@@ -71,22 +70,12 @@ impl FastWamSpec {
         }
     }
 
-    /// Latent channels: three colours × the kept DCT terms.
-    pub fn latent_channels(&self) -> usize {
-        3 * dct_terms(self.dct_max_order)
-    }
-
-    /// Latent video frames: the observation and one every `frame_stride` steps of the horizon,
-    /// `1 + horizon / stride`.
-    pub fn latent_frames(&self) -> usize {
-        1 + self.action_horizon / self.frame_stride.max(1)
-    }
-
     /// The Fast-WAM config: video latents `[C, 1 + H_a/stride, S/f, 2S/f]`, the goal's one-hot
     /// context tokens as the text, the 4-D proprio as the proprio token, 2-D actions.
     pub fn fastwam_config(&self, task: &TaskConfig) -> Config {
-        let side = task.image_size / self.block.max(1);
-        let c = self.latent_channels();
+        let layout = self.clip_layout();
+        let (frames, height, width) = layout.latent_grid(task);
+        let c = layout.latent_channels();
         Config {
             video: VideoConfig {
                 num_layers: self.num_layers,
@@ -115,42 +104,19 @@ impl FastWamSpec {
             proprio_dim: PROPRIO_DIM,
             sampler: SamplerConfig { num_inference_steps: 10, video_shift: 5.0, action_shift: 5.0 },
             sizes: Sizes {
-                latent_frames: self.latent_frames(),
-                latent_height: side,
-                latent_width: 2 * side,
+                latent_frames: frames,
+                latent_height: height,
+                latent_width: width,
                 action_horizon: self.action_horizon,
                 text_len: CONTEXT_TOKENS,
             },
         }
     }
 
-    /// Checks the clip layout against the task (the executed `task.chunk` actions end on a
-    /// video frame and leave actions to predict), the DCT block against the image, and the
-    /// Fast-WAM config.
+    /// Checks the clip layout against the task ([`ClipLayout::validate`]) and the Fast-WAM
+    /// config.
     pub fn validate(&self, task: &TaskConfig) -> Result<(), String> {
-        let f = self.block;
-        if f == 0 || !task.image_size.is_multiple_of(f) || !(task.image_size / f).is_multiple_of(2) {
-            return Err(format!(
-                "block {f} must divide image_size {} into an even latent side (patch 2)",
-                task.image_size
-            ));
-        }
-        if self.dct_max_order > 2 * (f - 1) || dct_terms(self.dct_max_order) > f * f {
-            return Err(format!("dct_max_order {} does not fit an {f}×{f} block", self.dct_max_order));
-        }
-        let stride = self.frame_stride;
-        if stride == 0 || !self.action_horizon.is_multiple_of(stride) || !task.chunk.is_multiple_of(stride) {
-            return Err(format!(
-                "frame_stride {stride} must divide action_horizon {} and the executed chunk {}",
-                self.action_horizon, task.chunk
-            ));
-        }
-        if self.action_horizon < task.chunk {
-            return Err(format!(
-                "action_horizon {} is shorter than the {} actions executed per replan",
-                self.action_horizon, task.chunk
-            ));
-        }
+        self.clip_layout().validate(task)?;
         self.fastwam_config(task).validate().map_err(|e| e.to_string())
     }
 }

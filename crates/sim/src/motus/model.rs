@@ -62,9 +62,8 @@ pub struct MotusModel {
 
 impl MotusModel {
     pub fn new(model: Motus, file: MotusFile) -> Result<Self, PolicyError> {
-        let s = &file.motus;
-        let code = DctImageCode::new(s.block, s.dct_max_order, file.task.image_size, file.stats.clone())?;
-        let vlm = s.latent_vlm(&file.task, model.device())?;
+        let code = file.motus.clip_layout().image_code(&file.task, file.stats.clone())?;
+        let vlm = file.motus.latent_vlm(&file.task, model.device())?;
         Ok(Self { model, code: Arc::new(code), vlm: Arc::new(vlm), file })
     }
 
@@ -103,7 +102,7 @@ impl MotusModel {
             video_ratio: spec.frame_stride,
         };
         // the goal's one-hot text is keyed by the bare instruction
-        MotusAdapter::new(self.model.clone(), spec.latent_grid(task), vlm_tokens, [3, s, s])
+        MotusAdapter::new(self.model.clone(), spec.clip_layout().latent_grid(task), vlm_tokens, [3, s, s])
             .with_prompt_prefix("")
             .with_dct(dct)
     }

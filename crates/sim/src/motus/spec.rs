@@ -6,7 +6,6 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use wamachine_motus::{ActionConfig, Config, UndConfig, VideoConfig, VlmConfig};
-use wamachine_policy::dct::dct_terms;
 use wamachine_policy::{LatentVlm, PolicyError};
 
 use crate::clips::ClipLayout;
@@ -76,17 +75,6 @@ impl MotusSpec {
         format!("V{}-A{}-U{}-L{}", self.video_dim, self.action_width, self.und_width, self.num_layers)
     }
 
-    /// Latent channels: three colours × the kept DCT terms.
-    pub fn latent_channels(&self) -> usize {
-        3 * dct_terms(self.dct_max_order)
-    }
-
-    /// Latent video frames: the observation and one every `frame_stride` steps of the horizon,
-    /// `1 + horizon / stride`.
-    pub fn latent_frames(&self) -> usize {
-        1 + self.action_horizon / self.frame_stride.max(1)
-    }
-
     /// The image code and clips of its training data.
     pub fn clip_layout(&self) -> ClipLayout {
         ClipLayout {
@@ -102,7 +90,7 @@ impl MotusSpec {
     /// reading features as wide as Qwen3-VL-2B's last hidden state (`vlm` is its config: the
     /// width the denoiser reads; no VLM weights belong to the model).
     pub fn motus_config(&self) -> Config {
-        let c = self.latent_channels();
+        let c = self.clip_layout().latent_channels();
         let vlm = VlmConfig::motus_vlm();
         Config {
             video: VideoConfig {
@@ -140,19 +128,14 @@ impl MotusSpec {
         }
     }
 
-    /// The latent grid `(frames, height, width)` of a clip's video on `task`.
-    pub fn latent_grid(&self, task: &TaskConfig) -> (usize, usize, usize) {
-        let side = task.image_size / self.block.max(1);
-        (self.latent_frames(), side, 2 * side)
-    }
-
     /// The frozen projection standing in for Qwen3-VL ([`LatentVlm`]): `A_t [W, D_t]` with
     /// entries `N(0, 1/D_t)`, `A_i [W, 4C]` with `N(0, 1/(4C))` and position codes `e [P, W]`
     /// with `N(0, 1)`, drawn in this order from `vlm_seed` (W the und adapter's input width).
     pub fn latent_vlm(&self, task: &TaskConfig, device: &Device) -> Result<LatentVlm, PolicyError> {
         let width = self.motus_config().und.vlm_dim;
-        let (_, h, w) = self.latent_grid(task);
-        let patch = 4 * self.latent_channels();
+        let layout = self.clip_layout();
+        let (_, h, w) = layout.latent_grid(task);
+        let patch = 4 * layout.latent_channels();
         let mut rng = ChaCha8Rng::seed_from_u64(self.vlm_seed);
         let mut normal = |shape: (usize, usize), std: f64| {
             let v: Vec<f32> =
@@ -165,33 +148,9 @@ impl MotusSpec {
         LatentVlm::new(&text, &image, &position)
     }
 
-    /// Checks the clip layout against the task (the executed `task.chunk` actions end on a
-    /// video frame and leave actions to predict), the DCT block against the image, and the
-    /// Motus config.
+    /// Checks the clip layout against the task ([`ClipLayout::validate`]) and the Motus config.
     pub fn validate(&self, task: &TaskConfig) -> Result<(), String> {
-        let f = self.block;
-        if f == 0 || !task.image_size.is_multiple_of(f) || !(task.image_size / f).is_multiple_of(2) {
-            return Err(format!(
-                "block {f} must divide image_size {} into an even latent side (patch 2)",
-                task.image_size
-            ));
-        }
-        if self.dct_max_order > 2 * (f - 1) || dct_terms(self.dct_max_order) > f * f {
-            return Err(format!("dct_max_order {} does not fit an {f}×{f} block", self.dct_max_order));
-        }
-        let stride = self.frame_stride;
-        if stride == 0 || !self.action_horizon.is_multiple_of(stride) || !task.chunk.is_multiple_of(stride) {
-            return Err(format!(
-                "frame_stride {stride} must divide action_horizon {} and the executed chunk {}",
-                self.action_horizon, task.chunk
-            ));
-        }
-        if self.action_horizon < task.chunk {
-            return Err(format!(
-                "action_horizon {} is shorter than the {} actions executed per replan",
-                self.action_horizon, task.chunk
-            ));
-        }
+        self.clip_layout().validate(task)?;
         self.motus_config().validate().map_err(|e| e.to_string())
     }
 }
@@ -213,7 +172,7 @@ mod tests {
         spec.validate(&task).unwrap();
         let cfg = spec.motus_config();
         // frames at steps 0, 4, 8, 12, 16 of [18 × 4 × 8] latents; 21 action tokens
-        assert_eq!(spec.latent_grid(&task), (5, 4, 8));
+        assert_eq!(spec.clip_layout().latent_grid(&task), (5, 4, 8));
         assert_eq!((cfg.video.in_dim, cfg.head_dim(), cfg.action.num_tokens()), (18, 16, 21));
         assert_eq!((cfg.num_layers(), cfg.und.vlm_dim), (30, 2048));
     }
