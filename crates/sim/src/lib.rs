@@ -33,6 +33,7 @@
 //!   model folder as a road policy, evaluation per mode);
 //! - [`clips`]: demonstrations as clips of actions and video frames, the training data of the
 //!   video-and-action models;
+//! - [`folder`]: a trained model's folder (`config.json`, weights, training log);
 //! - [`fastwam`]: a small Fast-WAM-IDM trained on the task (training, the model folder);
 //! - [`motus`]: a small Motus trained on the task (training, the model folder);
 //! - [`training`]: the optimisation pieces the trainers share;
@@ -44,6 +45,7 @@ pub mod controller;
 pub mod demo;
 pub mod env;
 pub mod fastwam;
+pub mod folder;
 pub mod motus;
 pub mod paired;
 pub mod render;
@@ -59,6 +61,7 @@ pub use controller::{
 };
 pub use demo::{demonstrate, demonstrations, DemoConfig, Sample};
 pub use env::{raw_observation, SimEnv};
+pub use folder::ModelFolder;
 pub use render::{render, Disk, Frame, View};
 pub use world::{
     Action, EpisodeSpec, Goal, Split, StepOutcome, TaskObservation, World, ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS,

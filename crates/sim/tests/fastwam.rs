@@ -13,7 +13,7 @@ use wamachine_policy::run_episode;
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::fastwam::train::Trainable;
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
-use wamachine_sim::{SimEnv, Split, TaskConfig};
+use wamachine_sim::{ModelFolder, SimEnv, Split, TaskConfig};
 use wamachine_stateful::{Mode, Profile, ReplanPath};
 
 fn shallow() -> FastWamSpec {

@@ -17,7 +17,7 @@ use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::motus::train::{batch_features, Trainable, POS_EMBEDDING};
 use wamachine_sim::motus::{profile_toml, train, LossPoint, MotusFile, MotusModel, MotusSpec, TrainConfig};
 use wamachine_sim::training::with_json_overrides;
-use wamachine_sim::{Goal, SimEnv, Split, TaskConfig};
+use wamachine_sim::{Goal, ModelFolder, SimEnv, Split, TaskConfig};
 use wamachine_stateful::{Mode, Profile, ReplanPath};
 
 fn shallow(groups: usize) -> MotusSpec {

@@ -5,7 +5,9 @@
 use candle_core::Device;
 use wamachine_policy::{run_episode, Mode, Policy};
 use wamachine_sim::tiny::{read_train_log, ModelFile, TinyModel, TinySpec, TrainConfig, SHIPPED_STAGES};
-use wamachine_sim::{demonstrate, raw_observation, DemoConfig, EpisodeSpec, Expert, SimEnv, Split, TaskConfig};
+use wamachine_sim::{
+    demonstrate, raw_observation, DemoConfig, EpisodeSpec, Expert, ModelFolder, SimEnv, Split, TaskConfig,
+};
 use wamachine_stateful::Profile;
 
 const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/tiny");

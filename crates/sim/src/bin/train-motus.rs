@@ -12,7 +12,7 @@ use anyhow::{anyhow, Context, Result};
 use wamachine_sim::motus::{profile_toml, train, MotusFile, MotusSpec, TrainConfig, TrainReport};
 use wamachine_sim::trainer_args::{self, Command};
 use wamachine_sim::training::{read_log, with_json_overrides};
-use wamachine_sim::TaskConfig;
+use wamachine_sim::{ModelFolder, TaskConfig};
 
 const USAGE: &str = "train-motus --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]
   --init PREV: continue from PREV/weights.safetensors (the spec of PREV/config.json), appending to PREV/train.json

@@ -13,7 +13,7 @@ use wamachine_sim::tiny::ModelFile;
 use wamachine_sim::tiny::{read_train_log, train, TinySpec, TrainConfig, SHIPPED_STAGES};
 use wamachine_sim::trainer_args::{self, Command};
 use wamachine_sim::training::with_json_overrides;
-use wamachine_sim::TaskConfig;
+use wamachine_sim::{ModelFolder, TaskConfig};
 
 const USAGE: &str = "train-tiny --out DIR [--stage K --init PREV] [--train JSON] [--tiny JSON] [--device cpu|cuda]
   --stage K:  stage K of the shipped recipe (1 = from the initialisation, the default)

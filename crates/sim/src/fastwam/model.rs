@@ -7,7 +7,7 @@
 //! the proprio in [−1, 1], velocity commands in [−1, 1] (no dataset statistics). The policy
 //! returns the whole `action_horizon` chunk; the task executes its first `task.chunk`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{DType, Device};
@@ -19,6 +19,7 @@ use wamachine_stateful::Profile;
 
 use crate::config::TaskConfig;
 use crate::fastwam::spec::FastWamSpec;
+use crate::folder::ModelFolder;
 use crate::tiny::eval::TrainedModel;
 use crate::tiny::GoalText;
 
@@ -32,20 +33,9 @@ pub struct FastWamFile {
     pub stats: LatentStats,
 }
 
-impl FastWamFile {
-    pub fn read(dir: &Path) -> Result<Self, PolicyError> {
-        let path = dir.join("config.json");
-        let text =
-            std::fs::read_to_string(&path).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        let file: Self =
-            serde_json::from_str(&text).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        file.fastwam.validate(&file.task).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        Ok(file)
-    }
-
-    /// The weights file of a model folder.
-    pub fn weights(dir: &Path) -> PathBuf {
-        dir.join("weights.safetensors")
+impl ModelFolder for FastWamFile {
+    fn check(&self) -> Result<(), String> {
+        self.fastwam.validate(&self.task)
     }
 }
 

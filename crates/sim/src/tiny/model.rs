@@ -7,7 +7,7 @@
 //! [`crate::SimEnv`]); its state is the task's proprio, already in [−1, 1]; its actions are the
 //! velocity commands, in [−1, 1] (the world clips them).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
@@ -18,6 +18,7 @@ use wamachine_policy::{CosmosAdapter, CosmosEncoder, InstructionEncoder, PolicyE
 use wamachine_stateful::Profile;
 
 use crate::config::TaskConfig;
+use crate::folder::ModelFolder;
 use crate::tiny::spec::TinySpec;
 use crate::world::{Goal, CONTEXT_DIM, CONTEXT_TOKENS};
 
@@ -30,19 +31,7 @@ pub struct ModelFile {
     pub stats: LatentStats,
 }
 
-impl ModelFile {
-    pub fn read(dir: &Path) -> Result<Self, PolicyError> {
-        let path = dir.join("config.json");
-        let text =
-            std::fs::read_to_string(&path).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        serde_json::from_str(&text).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))
-    }
-
-    /// The weights file of a model folder.
-    pub fn weights(dir: &Path) -> PathBuf {
-        dir.join("weights.safetensors")
-    }
-}
+impl ModelFolder for ModelFile {}
 
 /// A loaded model: the denoiser, its DCT code and its file.
 #[derive(Clone)]
