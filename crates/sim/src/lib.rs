@@ -33,12 +33,15 @@
 //!   model folder as a road policy, evaluation per mode);
 //! - [`clips`]: demonstrations as clips of actions and video frames, the training data of the
 //!   video-and-action models;
+//! - [`clip_training`]: what the trainings of the video-and-action models on clips share (a
+//!   step's draws, the two losses and their curve, the run report);
 //! - [`folder`]: a trained model's folder (`config.json`, weights, training log);
 //! - [`fastwam`]: a small Fast-WAM-IDM trained on the task (training, the model folder);
 //! - [`motus`]: a small Motus trained on the task (training, the model folder);
 //! - [`training`]: the optimisation pieces the trainers share;
 //! - [`trainer_args`]: the command line of the trainer binaries.
 
+pub mod clip_training;
 pub mod clips;
 pub mod config;
 pub mod controller;

@@ -10,6 +10,7 @@ use candle_core::{Device, Tensor};
 use wamachine_core::SplitDit;
 use wamachine_fastwam::StepInput;
 use wamachine_policy::run_episode;
+use wamachine_sim::clip_training::LossPoint;
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::fastwam::train::Trainable;
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
@@ -43,16 +44,16 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// Trains a shallow model for `steps` and saves it as a model folder with its profile.
-fn trained_folder(name: &str, steps: usize) -> (PathBuf, Trainable, Vec<wamachine_sim::fastwam::LossPoint>) {
+fn trained_folder(name: &str, steps: usize) -> (PathBuf, Trainable, Vec<LossPoint>) {
     let task = TaskConfig::reacher();
     let spec = shallow();
     let (model, report) = train(&task, &spec, &quick(steps), &Device::Cpu, |_| ()).unwrap();
     let dir = scratch(name);
     model.varmap.save(FastWamFile::weights(&dir)).unwrap();
-    let file = FastWamFile { task: task.clone(), fastwam: spec.clone(), stats: report.stats.clone() };
+    let file = FastWamFile { task: task.clone(), fastwam: spec.clone(), stats: report.run.stats.clone() };
     std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
     std::fs::write(dir.join("fastwam.toml"), profile_toml(&spec, &task).unwrap()).unwrap();
-    (dir, model, report.curve)
+    (dir, model, report.run.curve)
 }
 
 #[test]

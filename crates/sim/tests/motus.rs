@@ -13,9 +13,10 @@ use wamachine_core::SplitDit;
 use wamachine_motus::{Motus, MotusInput, VlmFeatures};
 use wamachine_policy::dct::{DctImageCode, LatentStats};
 use wamachine_policy::{run_episode, Image, MotusAdapter, MotusDct, Policy, RawObservation};
+use wamachine_sim::clip_training::LossPoint;
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::motus::train::{batch_features, Trainable, POS_EMBEDDING};
-use wamachine_sim::motus::{profile_toml, train, LossPoint, MotusFile, MotusModel, MotusSpec, TrainConfig};
+use wamachine_sim::motus::{profile_toml, train, MotusFile, MotusModel, MotusSpec, TrainConfig};
 use wamachine_sim::training::with_json_overrides;
 use wamachine_sim::{Goal, ModelFolder, SimEnv, Split, TaskConfig};
 use wamachine_stateful::{Mode, Profile, ReplanPath};
@@ -56,10 +57,10 @@ fn trained() -> &'static (PathBuf, Trainable, Vec<LossPoint>) {
         let (model, report) = train(&task, &spec, &quick(40), &Device::Cpu, |_| ()).unwrap();
         let dir = scratch("trained");
         model.varmap.save(MotusFile::weights(&dir)).unwrap();
-        let file = MotusFile { task: task.clone(), motus: spec.clone(), stats: report.stats.clone() };
+        let file = MotusFile { task: task.clone(), motus: spec.clone(), stats: report.run.stats.clone() };
         std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
         std::fs::write(dir.join("motus.toml"), profile_toml(&spec, &task).unwrap()).unwrap();
-        (dir, model, report.curve)
+        (dir, model, report.run.curve)
     })
 }
 

@@ -65,10 +65,10 @@ fn main() -> Result<()> {
         )
     })?;
     model.varmap.save(FastWamFile::weights(&out))?;
-    let file = FastWamFile { task, fastwam: spec, stats: report.stats.clone() };
+    let file = FastWamFile { task, fastwam: spec, stats: report.run.stats.clone() };
     std::fs::write(out.join("config.json"), serde_json::to_string_pretty(&file)?)?;
     let (parameters, clips, seconds, per_step) =
-        (report.parameters, report.clips, report.seconds, report.seconds_per_step);
+        (report.run.parameters, report.run.clips, report.run.seconds, report.run.seconds_per_step);
     log.push(report);
     std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&log)?)?;
     eprintln!(

@@ -27,4 +27,4 @@ pub mod train;
 pub use model::{FastWamFile, FastWamModel};
 pub use profile::profile_toml;
 pub use spec::FastWamSpec;
-pub use train::{train, LossPoint, TrainConfig, TrainReport};
+pub use train::{train, TrainConfig, TrainReport};

@@ -22,13 +22,12 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use wamachine_core::nn::KvCache;
 use wamachine_core::SplitDit;
 use wamachine_fastwam::{Config, FastWam, PrefillCache, StepInput};
-use wamachine_policy::dct::LatentStats;
 
+use crate::clip_training::{noised, LossPoint, Losses, RunReport, StepDraw};
 use crate::clips::{ClipBatch, Demonstrations};
 use crate::config::TaskConfig;
 use crate::fastwam::spec::FastWamSpec;
@@ -86,37 +85,14 @@ impl TrainConfig {
     }
 }
 
-/// One point of the loss curve: means over the last `log_every` steps.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LossPoint {
-    pub step: usize,
-    /// `video + action_weight·action`.
-    pub loss: f64,
-    pub video: f64,
-    pub action: f64,
-    pub lr: f64,
-    pub seconds: f64,
-}
-
 /// What a run produced besides the weights.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainReport {
     pub task: TaskConfig,
     pub fastwam: FastWamSpec,
     pub train: TrainConfig,
-    pub parameters: usize,
-    pub clips: usize,
-    pub demo_success_rate: f64,
-    /// The image-latent standardisation fitted on the demonstration frames.
-    pub stats: LatentStats,
-    pub curve: Vec<LossPoint>,
-    /// Steps actually run (fewer than `train.steps` only when `max_seconds` stopped it).
-    pub steps_done: usize,
-    pub seconds: f64,
-    /// Mean seconds per step after the first (the first includes the lazy allocations).
-    pub seconds_per_step: f64,
-    pub threads: usize,
-    pub device: String,
+    #[serde(flatten)]
+    pub run: RunReport,
 }
 
 /// The initial value of a Fast-WAM parameter (module docs): norms 1 (affine-norm biases 0),
@@ -134,12 +110,6 @@ fn init_rule(name: &str, dims: &[usize]) -> Init {
         let (fan_out, fan_in) = (dims[0], dims[1..].iter().product::<usize>());
         Init::Normal { std: (2.0 / (fan_in + fan_out) as f64).sqrt() }
     }
-}
-
-/// The mean losses of a batch.
-pub struct Losses {
-    pub video: Tensor,
-    pub action: Tensor,
 }
 
 /// A trainable model: the real [`FastWam`] built from a `VarMap` (official key names
@@ -176,15 +146,9 @@ impl Trainable {
         let x0 = &batch.video;
         let (b, _, t, h, w) = x0.dims5()?;
         let (video_dit, action_dit) = (self.model.video(), self.model.action());
-        let per_sample = |sigma: &[f64], rank: usize| {
-            let mut shape = vec![1; rank];
-            shape[0] = sigma.len();
-            Tensor::from_vec(sigma.iter().map(|&s| s as f32).collect::<Vec<_>>(), shape, x0.device())
-        };
         let context = self.model.context(&batch.text, &batch.proprio)?;
         // x_σ with the clean observation as frame 0, then the clean video for the prefill
-        let sv = per_sample(sigma_video, 5)?;
-        let noisy = (x0.broadcast_mul(&(1.0 - &sv)?)? + eps_video.broadcast_mul(&sv)?)?;
+        let noisy = noised(x0, eps_video, sigma_video)?;
         let noisy = Tensor::cat(&[&x0.narrow(2, 0, 1)?, &noisy.narrow(2, 1, t - 1)?], 2)?;
         let cond = self.model.video_condition(&Tensor::cat(&[&context, &context], 0)?, (t, h, w))?;
         let ts: Vec<f64> = sigma_video.iter().map(|s| 1000.0 * s).chain(std::iter::repeat_n(0.0, b)).collect();
@@ -200,8 +164,7 @@ impl Trainable {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let action_cond = self.model.action_condition(&context, PrefillCache::new(prefill))?;
         let a0 = &batch.actions;
-        let sa = per_sample(sigma_action, 3)?;
-        let noisy = (a0.broadcast_mul(&(1.0 - &sa)?)? + eps_action.broadcast_mul(&sa)?)?;
+        let noisy = noised(a0, eps_action, sigma_action)?;
         let ts: Vec<f64> = sigma_action.iter().map(|s| 1000.0 * s).collect();
         let step = action_dit.step_per_sample(&ts)?;
         let (hidden, _) = action_dit.embed(&StepInput { latent: noisy, t: 0.0 }, &action_cond)?;
@@ -226,62 +189,32 @@ pub fn train(
     let started = Instant::now();
     let cfg = spec.fastwam_config(task);
     let demos = Demonstrations::record(task, &spec.clip_layout(), tc.episodes, tc.stats_episodes)?;
-    let clips = demos.clips();
     let mut model = Trainable::new(&cfg, device, tc.seed)?;
     if let Some(path) = &tc.init {
         model.varmap.load(path)?;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xfa57_0001);
     let mut curve = Vec::new();
-    let normal = |rng: &mut ChaCha8Rng, n: usize, shape: &[usize]| -> candle_core::Result<Tensor> {
-        let v: Vec<f32> = (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-        Tensor::from_vec(v, shape, device)
-    };
     let end = training::optimize(
         &model.varmap,
         &[],
         &tc.optimization(),
         started,
         |_| {
-            let picks: Vec<(usize, usize)> = (0..tc.batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
-            let batch = demos.batch(&picks, device)?;
-            let sigma = |rng: &mut ChaCha8Rng| (0..tc.batch).map(|_| tc.sigma(rng.random::<f64>())).collect::<Vec<_>>();
-            let (sigma_video, sigma_action) = (sigma(&mut rng), sigma(&mut rng));
-            let eps_video = normal(&mut rng, batch.video.elem_count(), batch.video.dims())?;
-            let eps_action = normal(&mut rng, batch.actions.elem_count(), batch.actions.dims())?;
+            let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } =
+                StepDraw::new(&mut rng, &demos, tc.batch, |rng| tc.sigma(rng.random()), device)?;
             let Losses { video, action } =
                 model.losses(&batch, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
             let loss = (&video + (&action * tc.action_weight)?)?;
             Ok::<_, TrainError>(StepLosses { loss, logged: [video, action] })
         },
         |p| {
-            let [video, action] = p.means;
-            let point = LossPoint {
-                step: p.step,
-                loss: video + tc.action_weight * action,
-                video,
-                action,
-                lr: p.lr,
-                seconds: p.seconds,
-            };
+            let point = LossPoint::new(&p, [1.0, tc.action_weight]);
             progress(&point);
             curve.push(point);
         },
     )?;
-    let report = TrainReport {
-        task: task.clone(),
-        fastwam: spec.clone(),
-        train: tc.clone(),
-        parameters: model.parameters(),
-        clips: clips.len(),
-        demo_success_rate: demos.success_rate(),
-        stats: demos.code().stats().clone(),
-        curve,
-        steps_done: end.steps_done,
-        seconds: started.elapsed().as_secs_f64(),
-        seconds_per_step: end.seconds_per_step,
-        threads: candle_core::utils::get_num_threads(),
-        device: wamachine_core::device::name(device),
-    };
+    let run = RunReport::new(model.parameters(), &demos, curve, end, started, device);
+    let report = TrainReport { task: task.clone(), fastwam: spec.clone(), train: tc.clone(), run };
     Ok((model, report))
 }

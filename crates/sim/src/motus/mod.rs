@@ -28,4 +28,4 @@ pub mod train;
 pub use model::{MotusFile, MotusModel};
 pub use profile::profile_toml;
 pub use spec::MotusSpec;
-pub use train::{train, LossPoint, TrainConfig, TrainReport};
+pub use train::{train, TrainConfig, TrainReport};

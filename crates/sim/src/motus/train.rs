@@ -35,13 +35,12 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use wamachine_core::SplitDit;
 use wamachine_motus::{Config, Motus, MotusInput, VlmFeatures};
-use wamachine_policy::dct::LatentStats;
 use wamachine_policy::LatentVlm;
 
+use crate::clip_training::{noised, LossPoint, Losses, RunReport, StepDraw};
 use crate::clips::{ClipBatch, Demonstrations};
 use crate::config::TaskConfig;
 use crate::motus::spec::MotusSpec;
@@ -114,23 +113,6 @@ impl TrainConfig {
         let u = 1.0 - k as f64 / self.train_timesteps as f64;
         self.train_shift * u / (1.0 + (self.train_shift - 1.0) * u)
     }
-
-    /// One σ per sample of a batch, the table entry drawn uniformly.
-    fn draw_sigmas(&self, rng: &mut ChaCha8Rng) -> Vec<f64> {
-        (0..self.batch).map(|_| self.sigma(rng.random_range(0..self.train_timesteps))).collect()
-    }
-}
-
-/// One point of the loss curve: means over the last `log_every` steps.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LossPoint {
-    pub step: usize,
-    /// `video_weight·video + action_weight·action`.
-    pub loss: f64,
-    pub video: f64,
-    pub action: f64,
-    pub lr: f64,
-    pub seconds: f64,
 }
 
 /// What a run produced besides the weights.
@@ -139,19 +121,8 @@ pub struct TrainReport {
     pub task: TaskConfig,
     pub motus: MotusSpec,
     pub train: TrainConfig,
-    pub parameters: usize,
-    pub clips: usize,
-    pub demo_success_rate: f64,
-    /// The image-latent standardisation fitted on the demonstration frames.
-    pub stats: LatentStats,
-    pub curve: Vec<LossPoint>,
-    /// Steps actually run (fewer than `train.steps` only when `max_seconds` stopped it).
-    pub steps_done: usize,
-    pub seconds: f64,
-    /// Mean seconds per step after the first (the first includes the lazy allocations).
-    pub seconds_per_step: f64,
-    pub threads: usize,
-    pub device: String,
+    #[serde(flatten)]
+    pub run: RunReport,
 }
 
 /// The initial value of a Motus parameter (module docs).
@@ -191,12 +162,6 @@ pub fn pos_table(rows: usize, dim: usize, device: &Device) -> candle_core::Resul
     Tensor::from_vec(v, (1, rows, dim), device)
 }
 
-/// The mean losses of a batch.
-pub struct Losses {
-    pub video: Tensor,
-    pub action: Tensor,
-}
-
 /// A trainable model: the real [`Motus`] built from a `VarMap` (official key names
 /// `video_model.wan_model.…`, `action_expert.…`, `und_expert.…`).
 pub struct Trainable {
@@ -233,18 +198,11 @@ impl Trainable {
     ) -> candle_core::Result<Losses> {
         let (x0, a0) = (&batch.video, &batch.actions);
         let t = x0.dim(2)?;
-        let per_sample = |sigma: &[f64], rank: usize| {
-            let mut shape = vec![1; rank];
-            shape[0] = sigma.len();
-            Tensor::from_vec(sigma.iter().map(|&s| s as f32).collect::<Vec<_>>(), shape, x0.device())
-        };
-        let noised =
-            |x: &Tensor, eps: &Tensor, sigma: &Tensor| x.broadcast_mul(&(1.0 - sigma)?)? + eps.broadcast_mul(sigma)?;
         // x_σ with the clean observation latent as frame 0 (teacher forcing)
         let c0 = x0.narrow(2, 0, 1)?;
-        let video = noised(x0, eps_video, &per_sample(sigma_video, 5)?)?;
+        let video = noised(x0, eps_video, sigma_video)?;
         let video = Tensor::cat(&[&c0, &video.narrow(2, 1, t - 1)?], 2)?;
-        let action = noised(a0, eps_action, &per_sample(sigma_action, 3)?)?;
+        let action = noised(a0, eps_action, sigma_action)?;
         let text = Arc::new(self.model.text_context(&batch.text)?);
         let cond = self.model.condition(vlm, text, &batch.proprio, &c0, t)?;
         let (h, _) = self.model.embed(&MotusInput { video, action, t_video: 0.0, t_action: 0.0 }, &cond)?;
@@ -281,7 +239,6 @@ pub fn train(
     let started = Instant::now();
     let cfg = spec.motus_config();
     let demos = Demonstrations::record(task, &spec.clip_layout(), tc.episodes, tc.stats_episodes)?;
-    let clips = demos.clips();
     let vlm = spec.latent_vlm(task, device).map_err(|e| TrainError::Invalid(e.to_string()))?;
     let mut model = Trainable::new(&cfg, device, tc.seed)?;
     if let Some(path) = &tc.init {
@@ -289,56 +246,29 @@ pub fn train(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x3075_0001);
     let mut curve = Vec::new();
-    let normal = |rng: &mut ChaCha8Rng, shape: &[usize]| -> candle_core::Result<Tensor> {
-        let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-        Tensor::from_vec(v, shape, device)
-    };
+    let sigma = |rng: &mut ChaCha8Rng| tc.sigma(rng.random_range(0..tc.train_timesteps));
     let end = training::optimize(
         &model.varmap,
         &[POS_EMBEDDING],
         &tc.optimization(),
         started,
         |_| {
-            let picks: Vec<(usize, usize)> = (0..tc.batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
-            let batch = demos.batch(&picks, device)?;
+            let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } =
+                StepDraw::new(&mut rng, &demos, tc.batch, sigma, device)?;
             let features = batch_features(&vlm, &batch)?;
-            let (sigma_video, sigma_action) = (tc.draw_sigmas(&mut rng), tc.draw_sigmas(&mut rng));
-            let eps_video = normal(&mut rng, batch.video.dims())?;
-            let eps_action = normal(&mut rng, batch.actions.dims())?;
             let Losses { video, action } =
                 model.losses(&batch, &features, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
             let loss = ((&video * tc.video_weight)? + (&action * tc.action_weight)?)?;
             Ok::<_, TrainError>(StepLosses { loss, logged: [video, action] })
         },
         |p| {
-            let [video, action] = p.means;
-            let point = LossPoint {
-                step: p.step,
-                loss: tc.video_weight * video + tc.action_weight * action,
-                video,
-                action,
-                lr: p.lr,
-                seconds: p.seconds,
-            };
+            let point = LossPoint::new(&p, [tc.video_weight, tc.action_weight]);
             progress(&point);
             curve.push(point);
         },
     )?;
-    let report = TrainReport {
-        task: task.clone(),
-        motus: spec.clone(),
-        train: tc.clone(),
-        parameters: model.parameters(),
-        clips: clips.len(),
-        demo_success_rate: demos.success_rate(),
-        stats: demos.code().stats().clone(),
-        curve,
-        steps_done: end.steps_done,
-        seconds: started.elapsed().as_secs_f64(),
-        seconds_per_step: end.seconds_per_step,
-        threads: candle_core::utils::get_num_threads(),
-        device: wamachine_core::device::name(device),
-    };
+    let run = RunReport::new(model.parameters(), &demos, curve, end, started, device);
+    let report = TrainReport { task: task.clone(), motus: spec.clone(), train: tc.clone(), run };
     Ok((model, report))
 }
 
