@@ -39,6 +39,7 @@
 //! - [`fastwam`]: a small Fast-WAM-IDM trained on the task (training, the model folder);
 //! - [`motus`]: a small Motus trained on the task (training, the model folder);
 //! - [`training`]: the optimisation pieces the trainers share;
+//! - [`trainer`]: the driver of the video-and-action models' trainer binaries;
 //! - [`trainer_args`]: the command line of the trainer binaries.
 
 pub mod clip_training;
@@ -53,6 +54,7 @@ pub mod motus;
 pub mod paired;
 pub mod render;
 pub mod tiny;
+pub mod trainer;
 pub mod trainer_args;
 pub mod training;
 pub mod world;

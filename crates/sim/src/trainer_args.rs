@@ -1,6 +1,6 @@
 //! The command line every trainer binary reads: `--flag VALUE` pairs out of the binary's own
 //! flag list (a repeated flag keeps its last value), `--help` / `-h` anywhere a flag may stand,
-//! and the training device of `--device cpu|cuda`.
+//! the folder of `--out` and the training device of `--device cpu|cuda`.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -38,6 +38,17 @@ pub fn parse(args: impl IntoIterator<Item = String>, flags: &[&str]) -> Result<C
     Ok(Command::Train(TrainerArgs { values }))
 }
 
+/// This process's command line ([`parse`]); `None` once `--help` has printed `usage`.
+pub fn from_env(flags: &[&str], usage: &str) -> Result<Option<TrainerArgs>, String> {
+    match parse(std::env::args().skip(1), flags)? {
+        Command::Help => {
+            println!("{usage}");
+            Ok(None)
+        }
+        Command::Train(args) => Ok(Some(args)),
+    }
+}
+
 impl TrainerArgs {
     /// The value of `flag`, if given.
     pub fn get(&self, flag: &str) -> Option<&str> {
@@ -47,6 +58,11 @@ impl TrainerArgs {
     /// The value of `flag` as a path, if given.
     pub fn path(&self, flag: &str) -> Option<PathBuf> {
         self.get(flag).map(PathBuf::from)
+    }
+
+    /// `--out`, the folder to write (required).
+    pub fn out(&self) -> Result<PathBuf, String> {
+        self.path("--out").ok_or_else(|| "--out DIR is required".to_string())
     }
 
     /// `--device`: `cpu` (the default) or `cuda` (ordinal 0; needs the `cuda` feature).
@@ -71,7 +87,7 @@ mod tests {
     fn flags_values_and_help() {
         let Command::Train(args) = run("--out a --train {} --out b").unwrap() else { panic!("not a run") };
         assert_eq!((args.get("--out"), args.get("--train"), args.get("--init")), (Some("b"), Some("{}"), None));
-        assert_eq!(args.path("--out"), Some(PathBuf::from("b")));
+        assert_eq!((args.path("--out"), args.out()), (Some(PathBuf::from("b")), Ok(PathBuf::from("b"))));
         assert!(matches!(args.device(), Ok(Device::Cpu)));
         assert_eq!(run("--out a -h").unwrap(), Command::Help);
         assert_eq!(run("--help").unwrap(), Command::Help);
@@ -81,6 +97,8 @@ mod tests {
     fn errors_name_the_flag() {
         assert_eq!(run("--spec {}").unwrap_err(), "unknown argument --spec (see --help)");
         assert_eq!(run("--out").unwrap_err(), "--out needs a value");
+        let Command::Train(args) = run("--train {}").unwrap() else { panic!("not a run") };
+        assert_eq!(args.out().unwrap_err(), "--out DIR is required");
         let Command::Train(args) = run("--device tpu").unwrap() else { panic!("not a run") };
         assert_eq!(args.device().unwrap_err(), "unknown device tpu");
     }

@@ -1,79 +1,10 @@
-//! Trains the reacher Fast-WAM model (crates/sim/src/fastwam) and writes
-//! `OUT/weights.safetensors` (official Fast-WAM key names), `OUT/config.json` and
-//! `OUT/train.json` (one report per run: recipe, loss curve), and the profile `OUT/fastwam.toml`
-//! (`fastwam::profile_toml`; L ≥ 4) unless the folder already has one.
+//! Trains the reacher Fast-WAM model (crates/sim/src/fastwam): `OUT/weights.safetensors` (official
+//! Fast-WAM key names), `OUT/config.json`, `OUT/train.json` and the profile `OUT/fastwam.toml`.
 //!
-//! `train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]`:
-//! `--init` continues from `PREV/weights.safetensors` (same spec) and appends to
-//! `PREV/train.json`; the JSON objects override fields of `TrainConfig::shipped()` and of
-//! `FastWamSpec::shipped()`; `cuda` needs the `cuda` feature.
+//! `train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]`, the
+//! driver of [`wamachine_sim::trainer`] over `FastWamSpec` (`TrainConfig::shipped()` and
+//! `FastWamSpec::shipped()` under the JSON overrides).
 
-use anyhow::{anyhow, Context, Result};
-use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamSpec, TrainConfig, TrainReport};
-use wamachine_sim::trainer_args::{self, Command};
-use wamachine_sim::training::{read_log, with_json_overrides};
-use wamachine_sim::{ModelFolder, TaskConfig};
-
-const USAGE: &str = "train-fastwam --out DIR [--init PREV] [--train JSON] [--spec JSON] [--device cpu|cuda]
-  --init PREV: continue from PREV/weights.safetensors (the spec of PREV/config.json), appending to PREV/train.json
-  --train / --spec: JSON objects overriding fields of TrainConfig::shipped() / FastWamSpec::shipped()";
-
-fn main() -> Result<()> {
-    let flags = ["--out", "--init", "--train", "--spec", "--device"];
-    let args = match trainer_args::parse(std::env::args().skip(1), &flags).map_err(|e| anyhow!(e))? {
-        Command::Help => {
-            println!("{USAGE}");
-            return Ok(());
-        }
-        Command::Train(args) => args,
-    };
-    let device = args.device().map_err(|e| anyhow!(e))?;
-    let out = args.path("--out").context("--out DIR is required")?;
-    let init = args.path("--init");
-    let task = TaskConfig::reacher();
-    let mut tc: TrainConfig =
-        with_json_overrides(TrainConfig::shipped(), args.get("--train"), "--train").map_err(|e| anyhow!(e))?;
-    let (base_spec, mut log) = match &init {
-        None => (FastWamSpec::shipped(), Vec::new()),
-        Some(prev) => {
-            let file = FastWamFile::read(prev).map_err(|e| anyhow!("--init: {e}"))?;
-            tc.init = Some(FastWamFile::weights(prev).display().to_string());
-            (file.fastwam, read_log::<TrainReport>(prev).map_err(|e| anyhow!("--init: {e}"))?)
-        }
-    };
-    let spec: FastWamSpec = with_json_overrides(base_spec, args.get("--spec"), "--spec").map_err(|e| anyhow!(e))?;
-    std::fs::create_dir_all(&out)?;
-    let profile = out.join("fastwam.toml");
-    if !profile.exists() {
-        match profile_toml(&spec, &task) {
-            Ok(text) => std::fs::write(&profile, text)?,
-            Err(e) => eprintln!("train-fastwam: no profile written ({e})"),
-        }
-    }
-    eprintln!(
-        "train-fastwam: {} ({}), {:?}, {} CPU threads, recipe {}",
-        spec.size_label(),
-        serde_json::to_string(&spec)?,
-        device,
-        candle_core::utils::get_num_threads(),
-        serde_json::to_string(&tc)?
-    );
-    let (model, report) = train(&task, &spec, &tc, &device, |p| {
-        eprintln!(
-            "step {:>6}  loss {:.5}  video {:.5}  action {:.5}  lr {:.2e}  {:.0} s",
-            p.step, p.loss, p.video, p.action, p.lr, p.seconds
-        )
-    })?;
-    model.varmap.save(FastWamFile::weights(&out))?;
-    let file = FastWamFile { task, fastwam: spec, stats: report.run.stats.clone() };
-    std::fs::write(out.join("config.json"), serde_json::to_string_pretty(&file)?)?;
-    let (parameters, clips, seconds, per_step) =
-        (report.run.parameters, report.run.clips, report.run.seconds, report.run.seconds_per_step);
-    log.push(report);
-    std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&log)?)?;
-    eprintln!(
-        "train-fastwam: {parameters} parameters, {clips} clips, {seconds:.0} s ({per_step:.3} s/step) -> {}",
-        out.display()
-    );
-    Ok(())
+fn main() -> anyhow::Result<()> {
+    wamachine_sim::trainer::main::<wamachine_sim::fastwam::FastWamSpec>()
 }

@@ -11,8 +11,8 @@
 use anyhow::{anyhow, bail, Context, Result};
 use wamachine_sim::tiny::ModelFile;
 use wamachine_sim::tiny::{read_train_log, train, TinySpec, TrainConfig, SHIPPED_STAGES};
-use wamachine_sim::trainer_args::{self, Command};
-use wamachine_sim::training::with_json_overrides;
+use wamachine_sim::trainer_args;
+use wamachine_sim::training::{with_json_overrides, Recipe};
 use wamachine_sim::{ModelFolder, TaskConfig};
 
 const USAGE: &str = "train-tiny --out DIR [--stage K --init PREV] [--train JSON] [--tiny JSON] [--device cpu|cuda]
@@ -22,15 +22,11 @@ const USAGE: &str = "train-tiny --out DIR [--stage K --init PREV] [--train JSON]
 
 fn main() -> Result<()> {
     let flags = ["--out", "--stage", "--init", "--train", "--tiny", "--device"];
-    let args = match trainer_args::parse(std::env::args().skip(1), &flags).map_err(|e| anyhow!(e))? {
-        Command::Help => {
-            println!("{USAGE}");
-            return Ok(());
-        }
-        Command::Train(args) => args,
+    let Some(args) = trainer_args::from_env(&flags, USAGE).map_err(|e| anyhow!(e))? else {
+        return Ok(());
     };
     let device = args.device().map_err(|e| anyhow!(e))?;
-    let out = args.path("--out").context("--out DIR is required")?;
+    let out = args.out().map_err(|e| anyhow!(e))?;
     let init = args.path("--init");
     let stage: usize = match args.get("--stage") {
         Some(k) => k.parse().with_context(|| format!("--stage {k}: not a number"))?,
@@ -47,7 +43,7 @@ fn main() -> Result<()> {
     let task = TaskConfig::reacher();
     let mut tc: TrainConfig = with_json_overrides(recipe, args.get("--train"), "--train").map_err(|e| anyhow!(e))?;
     if let Some(prev) = &init {
-        tc.init = Some(ModelFile::weights(prev).display().to_string());
+        tc.continue_from(&ModelFile::weights(prev));
     }
     let tiny: TinySpec =
         with_json_overrides(TinySpec::shipped(), args.get("--tiny"), "--tiny").map_err(|e| anyhow!(e))?;

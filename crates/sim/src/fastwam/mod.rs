@@ -17,7 +17,8 @@
 //! - [`FastWamSpec`]: the size and layout → the `wamachine_fastwam::Config`;
 //! - [`train`]: flow matching of the video and of the actions given the clean video's prefill;
 //! - [`model`]: the model folder as a [`wamachine_policy::WamPolicy`];
-//! - [`profile`]: its WAMachine profile `fastwam.toml` (Fast-WAM's, the split scaled to L).
+//! - [`profile`]: its WAMachine profile `fastwam.toml` (Fast-WAM's, the split scaled to L);
+//! - its [`TrainerSpec`]: the model as the binary `train-fastwam` trains it ([`crate::trainer`]).
 
 pub mod model;
 pub mod profile;
@@ -28,3 +29,54 @@ pub use model::{FastWamFile, FastWamModel};
 pub use profile::profile_toml;
 pub use spec::FastWamSpec;
 pub use train::{train, TrainConfig, TrainReport};
+
+use candle_core::Device;
+use candle_nn::VarMap;
+use wamachine_policy::dct::LatentStats;
+
+use crate::clip_training::{LossPoint, RunReport};
+use crate::config::TaskConfig;
+use crate::tiny::train::TrainError;
+use crate::trainer::TrainerSpec;
+
+impl TrainerSpec for FastWamSpec {
+    const ID: &'static str = "fastwam";
+    const NAME: &'static str = "FastWamSpec";
+    type Recipe = TrainConfig;
+    type Report = TrainReport;
+    type File = FastWamFile;
+
+    fn shipped_recipe() -> TrainConfig {
+        TrainConfig::shipped()
+    }
+
+    fn size_label(&self) -> String {
+        format!("V{}-A{}-L{}", self.video_dim, self.action_width, self.num_layers)
+    }
+
+    fn profile_toml(&self, task: &TaskConfig) -> Result<String, String> {
+        profile_toml(self, task)
+    }
+
+    fn train(
+        &self,
+        task: &TaskConfig,
+        recipe: &TrainConfig,
+        device: &Device,
+        progress: impl FnMut(&LossPoint),
+    ) -> Result<(VarMap, TrainReport), TrainError> {
+        train(task, self, recipe, device, progress).map(|(model, report)| (model.varmap, report))
+    }
+
+    fn run(report: &TrainReport) -> &RunReport {
+        &report.run
+    }
+
+    fn file(self, task: TaskConfig, stats: LatentStats) -> FastWamFile {
+        FastWamFile { task, fastwam: self, stats }
+    }
+
+    fn of_file(file: FastWamFile) -> Self {
+        file.fastwam
+    }
+}

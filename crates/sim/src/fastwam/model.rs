@@ -22,6 +22,7 @@ use crate::fastwam::spec::FastWamSpec;
 use crate::folder::ModelFolder;
 use crate::tiny::eval::TrainedModel;
 use crate::tiny::GoalText;
+use crate::trainer::TrainerSpec;
 
 /// `config.json` of a Fast-WAM model folder.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

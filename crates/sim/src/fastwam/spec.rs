@@ -55,11 +55,6 @@ impl FastWamSpec {
         }
     }
 
-    /// A short size label, e.g. `V64-A48-L30`.
-    pub fn size_label(&self) -> String {
-        format!("V{}-A{}-L{}", self.video_dim, self.action_width, self.num_layers)
-    }
-
     /// The image code and clips of its training data.
     pub fn clip_layout(&self) -> ClipLayout {
         ClipLayout {

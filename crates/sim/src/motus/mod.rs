@@ -18,7 +18,8 @@
 //! - [`MotusSpec`]: the size and layout → the `wamachine_motus::Config`, and the VLM stand-in;
 //! - [`train`]: Motus's joint flow matching of video and actions;
 //! - [`model`]: the model folder as a [`wamachine_policy::WamPolicy`];
-//! - [`profile`]: its WAMachine profile `motus.toml` (Motus's, the split scaled to L).
+//! - [`profile`]: its WAMachine profile `motus.toml` (Motus's, the split scaled to L);
+//! - its [`TrainerSpec`]: the model as the binary `train-motus` trains it ([`crate::trainer`]).
 
 pub mod model;
 pub mod profile;
@@ -29,3 +30,54 @@ pub use model::{MotusFile, MotusModel};
 pub use profile::profile_toml;
 pub use spec::MotusSpec;
 pub use train::{train, TrainConfig, TrainReport};
+
+use candle_core::Device;
+use candle_nn::VarMap;
+use wamachine_policy::dct::LatentStats;
+
+use crate::clip_training::{LossPoint, RunReport};
+use crate::config::TaskConfig;
+use crate::tiny::train::TrainError;
+use crate::trainer::TrainerSpec;
+
+impl TrainerSpec for MotusSpec {
+    const ID: &'static str = "motus";
+    const NAME: &'static str = "MotusSpec";
+    type Recipe = TrainConfig;
+    type Report = TrainReport;
+    type File = MotusFile;
+
+    fn shipped_recipe() -> TrainConfig {
+        TrainConfig::shipped()
+    }
+
+    fn size_label(&self) -> String {
+        format!("V{}-A{}-U{}-L{}", self.video_dim, self.action_width, self.und_width, self.num_layers)
+    }
+
+    fn profile_toml(&self, task: &TaskConfig) -> Result<String, String> {
+        profile_toml(self, task)
+    }
+
+    fn train(
+        &self,
+        task: &TaskConfig,
+        recipe: &TrainConfig,
+        device: &Device,
+        progress: impl FnMut(&LossPoint),
+    ) -> Result<(VarMap, TrainReport), TrainError> {
+        train(task, self, recipe, device, progress).map(|(model, report)| (model.varmap, report))
+    }
+
+    fn run(report: &TrainReport) -> &RunReport {
+        &report.run
+    }
+
+    fn file(self, task: TaskConfig, stats: LatentStats) -> MotusFile {
+        MotusFile { task, motus: self, stats }
+    }
+
+    fn of_file(file: MotusFile) -> Self {
+        file.motus
+    }
+}

@@ -23,6 +23,7 @@ use crate::folder::ModelFolder;
 use crate::motus::spec::MotusSpec;
 use crate::tiny::eval::TrainedModel;
 use crate::tiny::GoalText;
+use crate::trainer::TrainerSpec;
 use crate::world::CONTEXT_TOKENS;
 
 /// `config.json` of a Motus model folder.

@@ -70,11 +70,6 @@ impl MotusSpec {
         }
     }
 
-    /// A short size label, e.g. `V64-A48-U32-L30`.
-    pub fn size_label(&self) -> String {
-        format!("V{}-A{}-U{}-L{}", self.video_dim, self.action_width, self.und_width, self.num_layers)
-    }
-
     /// The image code and clips of its training data.
     pub fn clip_layout(&self) -> ClipLayout {
         ClipLayout {
