@@ -7,6 +7,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -109,10 +110,10 @@ pub struct RunReport {
 }
 
 impl RunReport {
-    /// The report of a model of `parameters` trained on `demos` on `device`, its loop `started`
+    /// The report of the model of `varmap` trained on `demos` on `device`, its loop `started`
     /// and ended at `end` with `curve`.
     pub fn new(
-        parameters: usize,
+        varmap: &VarMap,
         demos: &Demonstrations,
         curve: Vec<LossPoint>,
         end: LoopEnd,
@@ -120,7 +121,7 @@ impl RunReport {
         device: &Device,
     ) -> Self {
         Self {
-            parameters,
+            parameters: varmap.all_vars().iter().map(|v| v.elem_count()).sum(),
             clips: demos.clips().len(),
             demo_success_rate: demos.success_rate(),
             stats: demos.code().stats().clone(),

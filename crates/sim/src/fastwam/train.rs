@@ -127,10 +127,6 @@ impl Trainable {
         Ok(Self { varmap, model })
     }
 
-    pub fn parameters(&self) -> usize {
-        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
-    }
-
     /// The flow-matching losses (module docs) of `batch` at the per-sample `sigma_video` and
     /// `sigma_action`, noise `eps_video` like the video (its frame 0 unused) and `eps_action`
     /// like the actions. The noisy video's step and the clean video's prefill run as one video
@@ -214,7 +210,7 @@ pub fn train(
             curve.push(point);
         },
     )?;
-    let run = RunReport::new(model.parameters(), &demos, curve, end, started, device);
+    let run = RunReport::new(&model.varmap, &demos, curve, end, started, device);
     let report = TrainReport { task: task.clone(), fastwam: spec.clone(), train: tc.clone(), run };
     Ok((model, report))
 }

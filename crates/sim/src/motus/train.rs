@@ -180,10 +180,6 @@ impl Trainable {
         Ok(Self { varmap, model })
     }
 
-    pub fn parameters(&self) -> usize {
-        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
-    }
-
     /// The joint flow-matching losses (module docs) of `batch` with und features `vlm`, at the
     /// per-sample `sigma_video` and `sigma_action`, noise `eps_video` like the video (its
     /// frame 0 unused) and `eps_action` like the actions: one network call over the batch.
@@ -267,7 +263,7 @@ pub fn train(
             curve.push(point);
         },
     )?;
-    let run = RunReport::new(model.parameters(), &demos, curve, end, started, device);
+    let run = RunReport::new(&model.varmap, &demos, curve, end, started, device);
     let report = TrainReport { task: task.clone(), motus: spec.clone(), train: tc.clone(), run };
     Ok((model, report))
 }
