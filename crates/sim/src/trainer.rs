@@ -164,3 +164,31 @@ fn continued<S: TrainerSpec>(prev: &Path, recipe: &mut S::Recipe) -> Result<(S, 
     recipe.continue_from(&S::File::weights(prev));
     Ok((S::of_file(file), read_log(prev)?))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fastwam::FastWamSpec;
+    use crate::motus::MotusSpec;
+    use wamachine_stateful::Profile;
+
+    #[test]
+    fn the_help_names_the_binary_and_its_spec() {
+        let help = usage::<MotusSpec>("train-motus");
+        assert!(help.starts_with("train-motus --out DIR [--init PREV] [--train JSON] [--spec JSON]"), "{help}");
+        assert!(help.ends_with("TrainConfig::shipped() / MotusSpec::shipped()"), "{help}");
+        assert!(usage::<FastWamSpec>("train-fastwam").ends_with("/ FastWamSpec::shipped()"));
+    }
+
+    #[test]
+    fn the_shipped_folders_hold_the_profiles_the_trainers_write() {
+        fn shipped<S: TrainerSpec>(folder: &str) {
+            let text = S::default().profile_toml(&TaskConfig::reacher()).unwrap();
+            Profile::from_model_toml(&text).unwrap();
+            let path = format!("{}/../../models/{folder}/{}.toml", env!("CARGO_MANIFEST_DIR"), S::ID);
+            assert_eq!(std::fs::read_to_string(&path).unwrap(), text, "regenerate {path}");
+        }
+        shipped::<FastWamSpec>("fastwam-reacher");
+        shipped::<MotusSpec>("motus-reacher");
+    }
+}

@@ -9,38 +9,19 @@ use std::path::PathBuf;
 use candle_core::{Device, Tensor};
 use wamachine_core::SplitDit;
 use wamachine_fastwam::StepInput;
-use wamachine_policy::run_episode;
 use wamachine_sim::clip_training::LossPoint;
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::fastwam::train::Trainable;
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
-use wamachine_sim::{ModelFolder, SimEnv, Split, TaskConfig};
-use wamachine_stateful::{Mode, Profile, ReplanPath};
+use wamachine_sim::{ModelFolder, TaskConfig};
+use wamachine_stateful::Profile;
 
 fn shallow() -> FastWamSpec {
     FastWamSpec { num_layers: 4, ..FastWamSpec::shipped() }
 }
 
 fn quick(steps: usize) -> TrainConfig {
-    TrainConfig {
-        episodes: 40,
-        stats_episodes: 10,
-        steps,
-        batch: 8,
-        lr: 2e-3,
-        warmup: 5,
-        log_every: 10,
-        ema_decay: 0.0,
-        ..TrainConfig::shipped()
-    }
-}
-
-/// A fresh directory under the system temp dir.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("wamachine-fastwam-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::quick(TrainConfig::shipped(), 40, steps)
 }
 
 /// Trains a shallow model for `steps` and saves it as a model folder with its profile.
@@ -48,11 +29,7 @@ fn trained_folder(name: &str, steps: usize) -> (PathBuf, Trainable, Vec<LossPoin
     let task = TaskConfig::reacher();
     let spec = shallow();
     let (model, report) = train(&task, &spec, &quick(steps), &Device::Cpu, |_| ()).unwrap();
-    let dir = scratch(name);
-    model.varmap.save(FastWamFile::weights(&dir)).unwrap();
-    let file = FastWamFile { task: task.clone(), fastwam: spec.clone(), stats: report.run.stats.clone() };
-    std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
-    std::fs::write(dir.join("fastwam.toml"), profile_toml(&spec, &task).unwrap()).unwrap();
+    let dir = common::save_folder(&format!("fastwam-{name}"), &task, &spec, &model.varmap, &report);
     (dir, model, report.run.curve)
 }
 
@@ -97,28 +74,9 @@ fn training_lowers_both_losses_and_the_folder_round_trips() {
 fn the_folder_runs_closed_loop_in_native_and_stateful_modes() {
     let (dir, _, _) = trained_folder("road", 10);
     let model = FastWamModel::load(&dir, &Device::Cpu).unwrap();
-    let profile = Profile::from_file(dir.join("fastwam.toml")).unwrap();
-    for mode in [Mode::Native, Mode::Stateful] {
-        let mut policy = model.policy(profile.clone().with_mode(mode), 195).unwrap();
-        let mut env = SimEnv::new(model.file().task.clone(), Split::Heldout, 0);
-        let mut chunks = Vec::new();
-        let report =
-            run_episode(&mut policy, &mut env, 0, 3, &mut |out| chunks.push(out.actions.values.clone())).unwrap();
-        assert_eq!(report.records.len(), 3, "{mode:?}");
-        // every replan hands the whole 16-action chunk to the task (which executes 8)
-        assert_eq!(chunks.len(), 3);
-        for chunk in &chunks {
-            assert_eq!(chunk.len(), 16 * 2, "{mode:?}");
-            assert!(chunk.iter().all(|v| v.is_finite()), "{mode:?}");
-        }
-        let later: Vec<ReplanPath> = report.records[1..].iter().map(|r| r.path).collect();
-        let prefixed = |p: &ReplanPath| matches!(p, ReplanPath::AcceptedPrefix | ReplanPath::RejectedPrefix);
-        match mode {
-            Mode::Native => assert!(!later.iter().any(prefixed), "{later:?}"),
-            // OR: an anticipatory prefix under ψ (the predicted frame at step 8) before every later replan
-            _ => assert!(later.iter().all(prefixed), "{later:?}"),
-        }
-    }
+    let paths = common::stateful_paths(&model, &Profile::from_file(dir.join("fastwam.toml")).unwrap());
+    // OR: an anticipatory prefix under ψ (the predicted frame at step 8) before every later replan
+    assert!(paths[1..].iter().all(common::prefixed), "{paths:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -132,14 +90,7 @@ fn bad_input_is_refused_with_a_clear_error() {
     let err = train(&task, &spec, &quick(1), &Device::Cpu, |_| ()).err().unwrap().to_string();
     assert!(err.contains("head_dim"), "{err}");
     assert!(profile_toml(&FastWamSpec { num_layers: 2, ..shallow() }, &task).is_err());
-
-    let dir = scratch("bad");
-    let err = FastWamModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
-    assert!(err.contains("config.json"), "{err}");
-    std::fs::write(dir.join("config.json"), r#"{"task": 1}"#).unwrap();
-    let err = FastWamModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
-    assert!(err.contains("config.json"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
+    common::refuses_bad_folders("fastwam-bad", |dir| FastWamModel::load(dir, &Device::Cpu).err());
 }
 
 #[test]
@@ -181,9 +132,7 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
         let v = m.action().forward(&StepInput { latent: noisy, t: 1000.0 * sa[i] }, &action_cond).unwrap();
         action += scalar((v - (&ea - &a0).unwrap()).unwrap().sqr().unwrap().mean_all().unwrap()) / 2.0;
     }
-    let (mv, ma) = (scalar(merged.video), scalar(merged.action));
-    assert!((mv - video).abs() < 1e-5 * video.max(1.0), "video loss {mv} vs {video}");
-    assert!((ma - action).abs() < 1e-5 * action.max(1.0), "action loss {ma} vs {action}");
+    common::same_losses(merged, video, action);
 }
 
 #[test]

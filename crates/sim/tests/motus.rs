@@ -12,39 +12,21 @@ use candle_core::{Device, Tensor};
 use wamachine_core::SplitDit;
 use wamachine_motus::{Motus, MotusInput, VlmFeatures};
 use wamachine_policy::dct::{DctImageCode, LatentStats};
-use wamachine_policy::{run_episode, Image, MotusAdapter, MotusDct, Policy, RawObservation};
+use wamachine_policy::{Image, MotusAdapter, MotusDct, Policy, RawObservation};
 use wamachine_sim::clip_training::LossPoint;
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::motus::train::{batch_features, Trainable, POS_EMBEDDING};
 use wamachine_sim::motus::{profile_toml, train, MotusFile, MotusModel, MotusSpec, TrainConfig};
 use wamachine_sim::training::with_json_overrides;
-use wamachine_sim::{Goal, ModelFolder, SimEnv, Split, TaskConfig};
-use wamachine_stateful::{Mode, Profile, ReplanPath};
+use wamachine_sim::{Goal, ModelFolder, TaskConfig};
+use wamachine_stateful::Profile;
 
 fn shallow(groups: usize) -> MotusSpec {
     MotusSpec { num_layers: groups, ..MotusSpec::shipped() }
 }
 
 fn quick(steps: usize) -> TrainConfig {
-    TrainConfig {
-        episodes: 30,
-        stats_episodes: 10,
-        steps,
-        batch: 8,
-        lr: 2e-3,
-        warmup: 5,
-        log_every: 10,
-        ema_decay: 0.0,
-        ..TrainConfig::shipped()
-    }
-}
-
-/// A fresh directory under the system temp dir.
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("wamachine-motus-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::quick(TrainConfig::shipped(), 30, steps)
 }
 
 /// One 4-group model trained for 40 steps, saved as a model folder with its profile (shared by
@@ -55,11 +37,7 @@ fn trained() -> &'static (PathBuf, Trainable, Vec<LossPoint>) {
         let task = TaskConfig::reacher();
         let spec = shallow(4);
         let (model, report) = train(&task, &spec, &quick(40), &Device::Cpu, |_| ()).unwrap();
-        let dir = scratch("trained");
-        model.varmap.save(MotusFile::weights(&dir)).unwrap();
-        let file = MotusFile { task: task.clone(), motus: spec.clone(), stats: report.run.stats.clone() };
-        std::fs::write(dir.join("config.json"), serde_json::to_string(&file).unwrap()).unwrap();
-        std::fs::write(dir.join("motus.toml"), profile_toml(&spec, &task).unwrap()).unwrap();
+        let dir = common::save_folder("motus-trained", &task, &spec, &model.varmap, &report);
         (dir, model, report.run.curve)
     })
 }
@@ -67,7 +45,7 @@ fn trained() -> &'static (PathBuf, Trainable, Vec<LossPoint>) {
 /// A copy of the trained folder to alter.
 fn copy_of_trained(name: &str) -> PathBuf {
     let (dir, _, _) = trained();
-    let copy = scratch(name);
+    let copy = common::scratch(&format!("motus-{name}"));
     for f in ["config.json", "weights.safetensors", "motus.toml"] {
         std::fs::copy(dir.join(f), copy.join(f)).unwrap();
     }
@@ -141,28 +119,9 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
 fn the_folder_runs_closed_loop_in_native_and_stateful_modes() {
     let (dir, _, _) = trained();
     let model = MotusModel::load(dir, &Device::Cpu).unwrap();
-    let profile = Profile::from_file(dir.join("motus.toml")).unwrap();
-    for mode in [Mode::Native, Mode::Stateful] {
-        let mut policy = model.policy(profile.clone().with_mode(mode), 195).unwrap();
-        let mut env = SimEnv::new(model.file().task.clone(), Split::Heldout, 0);
-        let mut chunks = Vec::new();
-        let report =
-            run_episode(&mut policy, &mut env, 0, 3, &mut |out| chunks.push(out.actions.values.clone())).unwrap();
-        assert_eq!(report.records.len(), 3, "{mode:?}");
-        // every replan hands the whole 16-action chunk to the task (which executes 8)
-        assert_eq!(chunks.len(), 3);
-        for chunk in &chunks {
-            assert_eq!(chunk.len(), 16 * 2, "{mode:?}");
-            assert!(chunk.iter().all(|v| v.is_finite()), "{mode:?}");
-        }
-        let paths: Vec<ReplanPath> = report.records.iter().map(|r| r.path).collect();
-        let prefixed = |p: &ReplanPath| matches!(p, ReplanPath::AcceptedPrefix | ReplanPath::RejectedPrefix);
-        match mode {
-            Mode::Native => assert!(!paths.iter().any(prefixed), "{paths:?}"),
-            // OR: an anticipatory prefix under ψ (the predicted frame at step 8) before the second replan
-            _ => assert!(prefixed(&paths[1]), "{paths:?}"),
-        }
-    }
+    let paths = common::stateful_paths(&model, &Profile::from_file(dir.join("motus.toml")).unwrap());
+    // OR: an anticipatory prefix under ψ (the predicted frame at step 8) before the second replan
+    assert!(common::prefixed(&paths[1]), "{paths:?}");
 }
 
 #[test]
@@ -200,9 +159,7 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
         video += scalar(err.sqr().unwrap().sum_all().unwrap()) / x0.elem_count() as f64 / 2.0;
         action += scalar((out.action - (&ea - &a0).unwrap()).unwrap().sqr().unwrap().mean_all().unwrap()) / 2.0;
     }
-    let (mv, ma) = (scalar(merged.video), scalar(merged.action));
-    assert!((mv - video).abs() < 1e-5 * video.max(1.0), "video loss {mv} vs {video}");
-    assert!((ma - action).abs() < 1e-5 * action.max(1.0), "action loss {ma} vs {action}");
+    common::same_losses(merged, video, action);
 }
 
 #[test]
@@ -287,13 +244,7 @@ fn bad_input_is_refused_with_a_clear_error() {
     assert!(err.contains("action latent is [2, 8, 2]"), "{err}");
 
     // folders: a missing or malformed config.json is named
-    let dir = scratch("bad");
-    let err = MotusModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
-    assert!(err.contains("config.json"), "{err}");
-    std::fs::write(dir.join("config.json"), r#"{"task": 1}"#).unwrap();
-    let err = MotusModel::load(&dir, &Device::Cpu).err().unwrap().to_string();
-    assert!(err.contains("config.json"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
+    common::refuses_bad_folders("motus-bad", |dir| MotusModel::load(dir, &Device::Cpu).err());
 
     // the road: a NaN state and a missing camera are named
     let (dir, _, _) = trained();

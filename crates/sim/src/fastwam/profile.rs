@@ -92,13 +92,10 @@ mod tests {
     use wamachine_stateful::Profile;
 
     #[test]
-    fn the_profile_parses_and_the_shipped_file_is_generated() {
-        let task = TaskConfig::reacher();
-        let text = profile_toml(&FastWamSpec::shipped(), &task).unwrap();
+    fn the_action_remap_shifts_by_the_executed_chunk() {
+        // the shipped folder's file is this text (`trainer::tests`)
+        let text = profile_toml(&FastWamSpec::shipped(), &TaskConfig::reacher()).unwrap();
         let profile = Profile::from_model_toml(&text).unwrap();
-        let action = profile.branch("action").unwrap();
-        assert_eq!(action.track[0].shift, 8);
-        let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/fastwam-reacher/fastwam.toml");
-        assert_eq!(std::fs::read_to_string(shipped).unwrap(), text, "regenerate {shipped}");
+        assert_eq!(profile.branch("action").unwrap().track[0].shift, 8);
     }
 }

@@ -80,7 +80,8 @@ mod tests {
     use wamachine_stateful::Profile;
 
     #[test]
-    fn the_profile_parses_and_the_shipped_file_is_generated() {
+    fn the_split_scales_and_the_action_remap_shifts_by_the_executed_chunk() {
+        // the shipped folder's file is this text (`trainer::tests`)
         let task = TaskConfig::reacher();
         let text = profile_toml(&MotusSpec::shipped(), &task).unwrap();
         let profile = Profile::from_model_toml(&text).unwrap();
@@ -88,8 +89,6 @@ mod tests {
         assert_eq!((joint.split.q, joint.split.s, joint.split.e, joint.split.l), (2, 7, 26, 30));
         assert_eq!((joint.track[1].name.as_str(), joint.track[1].shift), ("action", 8));
         assert!(text.contains("# 11 layer groups evaluated on reuse"));
-        let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/motus-reacher/motus.toml");
-        assert_eq!(std::fs::read_to_string(shipped).unwrap(), text, "regenerate {shipped}");
         assert!(profile_toml(&MotusSpec { num_layers: 3, ..MotusSpec::shipped() }, &task).is_err());
     }
 }
