@@ -33,21 +33,28 @@
 //!   model folder as a road policy, evaluation per mode);
 //! - [`clips`]: demonstrations as clips of actions and video frames, the training data of the
 //!   video-and-action models;
+//! - [`clip_training`]: what the trainings of the video-and-action models on clips share (a
+//!   step's draws, the two losses and their curve, the run report);
+//! - [`folder`]: a trained model's folder (`config.json`, weights, training log);
 //! - [`fastwam`]: a small Fast-WAM-IDM trained on the task (training, the model folder);
 //! - [`motus`]: a small Motus trained on the task (training, the model folder);
 //! - [`training`]: the optimisation pieces the trainers share;
+//! - [`trainer`]: the driver of the video-and-action models' trainer binaries;
 //! - [`trainer_args`]: the command line of the trainer binaries.
 
+pub mod clip_training;
 pub mod clips;
 pub mod config;
 pub mod controller;
 pub mod demo;
 pub mod env;
 pub mod fastwam;
+pub mod folder;
 pub mod motus;
 pub mod paired;
 pub mod render;
 pub mod tiny;
+pub mod trainer;
 pub mod trainer_args;
 pub mod training;
 pub mod world;
@@ -59,6 +66,7 @@ pub use controller::{
 };
 pub use demo::{demonstrate, demonstrations, DemoConfig, Sample};
 pub use env::{raw_observation, SimEnv};
+pub use folder::ModelFolder;
 pub use render::{render, Disk, Frame, View};
 pub use world::{
     Action, EpisodeSpec, Goal, Split, StepOutcome, TaskObservation, World, ACTION_DIM, CONTEXT_DIM, CONTEXT_TOKENS,

@@ -7,7 +7,7 @@
 //! the proprio in [−1, 1], velocity commands in [−1, 1] (no dataset statistics). The policy
 //! returns the whole `action_horizon` chunk; the task executes its first `task.chunk`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{DType, Device};
@@ -19,8 +19,10 @@ use wamachine_stateful::Profile;
 
 use crate::config::TaskConfig;
 use crate::fastwam::spec::FastWamSpec;
+use crate::folder::ModelFolder;
 use crate::tiny::eval::TrainedModel;
 use crate::tiny::GoalText;
+use crate::trainer::TrainerSpec;
 
 /// `config.json` of a Fast-WAM model folder.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -32,20 +34,9 @@ pub struct FastWamFile {
     pub stats: LatentStats,
 }
 
-impl FastWamFile {
-    pub fn read(dir: &Path) -> Result<Self, PolicyError> {
-        let path = dir.join("config.json");
-        let text =
-            std::fs::read_to_string(&path).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        let file: Self =
-            serde_json::from_str(&text).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        file.fastwam.validate(&file.task).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        Ok(file)
-    }
-
-    /// The weights file of a model folder.
-    pub fn weights(dir: &Path) -> PathBuf {
-        dir.join("weights.safetensors")
+impl ModelFolder for FastWamFile {
+    fn check(&self) -> Result<(), String> {
+        self.fastwam.validate(&self.task)
     }
 }
 
@@ -59,8 +50,7 @@ pub struct FastWamModel {
 
 impl FastWamModel {
     pub fn new(model: FastWam, file: FastWamFile) -> Result<Self, PolicyError> {
-        let s = &file.fastwam;
-        let code = DctImageCode::new(s.block, s.dct_max_order, file.task.image_size, file.stats.clone())?;
+        let code = file.fastwam.clip_layout().image_code(&file.task, file.stats.clone())?;
         Ok(Self { model, code: Arc::new(code), file })
     }
 

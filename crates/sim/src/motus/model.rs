@@ -8,7 +8,7 @@
 //! the proprio in [−1, 1], velocity commands in [−1, 1] (no dataset statistics). The policy
 //! returns the whole `action_horizon` chunk; the task executes its first `task.chunk`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{DType, Device};
@@ -19,9 +19,11 @@ use wamachine_policy::{LatentVlm, MotusAdapter, MotusDct, Policy, PolicyError, W
 use wamachine_stateful::Profile;
 
 use crate::config::TaskConfig;
+use crate::folder::ModelFolder;
 use crate::motus::spec::MotusSpec;
 use crate::tiny::eval::TrainedModel;
 use crate::tiny::GoalText;
+use crate::trainer::TrainerSpec;
 use crate::world::CONTEXT_TOKENS;
 
 /// `config.json` of a Motus model folder.
@@ -34,20 +36,9 @@ pub struct MotusFile {
     pub stats: LatentStats,
 }
 
-impl MotusFile {
-    pub fn read(dir: &Path) -> Result<Self, PolicyError> {
-        let path = dir.join("config.json");
-        let text =
-            std::fs::read_to_string(&path).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        let file: Self =
-            serde_json::from_str(&text).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        file.motus.validate(&file.task).map_err(|e| PolicyError::Usage(format!("{}: {e}", path.display())))?;
-        Ok(file)
-    }
-
-    /// The weights file of a model folder.
-    pub fn weights(dir: &Path) -> PathBuf {
-        dir.join("weights.safetensors")
+impl ModelFolder for MotusFile {
+    fn check(&self) -> Result<(), String> {
+        self.motus.validate(&self.task)
     }
 }
 
@@ -62,9 +53,8 @@ pub struct MotusModel {
 
 impl MotusModel {
     pub fn new(model: Motus, file: MotusFile) -> Result<Self, PolicyError> {
-        let s = &file.motus;
-        let code = DctImageCode::new(s.block, s.dct_max_order, file.task.image_size, file.stats.clone())?;
-        let vlm = s.latent_vlm(&file.task, model.device())?;
+        let code = file.motus.clip_layout().image_code(&file.task, file.stats.clone())?;
+        let vlm = file.motus.latent_vlm(&file.task, model.device())?;
         Ok(Self { model, code: Arc::new(code), vlm: Arc::new(vlm), file })
     }
 
@@ -103,7 +93,7 @@ impl MotusModel {
             video_ratio: spec.frame_stride,
         };
         // the goal's one-hot text is keyed by the bare instruction
-        MotusAdapter::new(self.model.clone(), spec.latent_grid(task), vlm_tokens, [3, s, s])
+        MotusAdapter::new(self.model.clone(), spec.clip_layout().latent_grid(task), vlm_tokens, [3, s, s])
             .with_prompt_prefix("")
             .with_dct(dct)
     }

@@ -35,58 +35,34 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use wamachine_core::SplitDit;
 use wamachine_motus::{Config, Motus, MotusInput, VlmFeatures};
-use wamachine_policy::dct::LatentStats;
 use wamachine_policy::LatentVlm;
 
+use crate::clip_training::{noised, LossPoint, Losses, RunReport, StepDraw};
 use crate::clips::{ClipBatch, Demonstrations};
 use crate::config::TaskConfig;
 use crate::motus::spec::MotusSpec;
 use crate::tiny::train::TrainError;
-use crate::training::{self, Init, Optimization, StepLosses};
+use crate::training::{self, recipe, Init, Recipe, StepLosses};
 
 /// The key of Motus's fixed positional table (a buffer in the official model).
 pub const POS_EMBEDDING: &str = "action_expert.input_encoder.pos_embedding";
 
-/// Settings of a training run.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainConfig {
-    /// Demonstration episodes: train-split episodes `0..episodes`.
-    pub episodes: u64,
-    /// Episodes `0..stats_episodes` whose frames fit the latent standardisation.
-    pub stats_episodes: u64,
-    pub steps: usize,
-    pub batch: usize,
-    /// Peak learning rate (linear warm-up, then cosine decay to `min_lr`).
-    pub lr: f64,
-    pub min_lr: f64,
-    pub warmup: usize,
-    pub weight_decay: f64,
-    /// Global gradient-norm clip.
-    pub grad_clip: f64,
-    /// Shift s of the training σ table.
-    pub train_shift: f64,
-    /// Steps N of the training σ table.
-    pub train_timesteps: usize,
-    /// Weights of the video and the action loss.
-    pub video_weight: f64,
-    pub action_weight: f64,
-    /// Seed of the initialisation, batch order, σ and ε draws.
-    pub seed: u64,
-    /// Steps between loss-curve points.
-    pub log_every: usize,
-    /// Decay of the exponential moving average of the weights (the saved weights); 0 = off.
-    pub ema_decay: f64,
-    /// Stop early (and say so in the report) once training has run this long.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub max_seconds: Option<f64>,
-    /// Start from these weights (a `weights.safetensors` of the same size); fresh optimizer.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init: Option<String>,
+recipe! {
+    /// Settings of a training run.
+    pub struct TrainConfig {
+        /// Episodes `0..stats_episodes` whose frames fit the latent standardisation.
+        pub stats_episodes: u64,
+        /// Shift s of the training σ table.
+        pub train_shift: f64,
+        /// Steps N of the training σ table.
+        pub train_timesteps: usize,
+        /// Weights of the video and the action loss.
+        pub video_weight: f64,
+        pub action_weight: f64,
+    }
 }
 
 impl TrainConfig {
@@ -132,43 +108,11 @@ impl TrainConfig {
         Ok(())
     }
 
-    /// The loop's optimisation settings.
-    fn optimization(&self) -> Optimization {
-        Optimization {
-            steps: self.steps,
-            lr: self.lr,
-            min_lr: self.min_lr,
-            warmup: self.warmup,
-            weight_decay: self.weight_decay,
-            grad_clip: self.grad_clip,
-            ema_decay: self.ema_decay,
-            log_every: self.log_every,
-            max_seconds: self.max_seconds,
-        }
-    }
-
     /// σ of entry k of the training table: `u = 1 − k/N`, `σ = s·u / (1 + (s − 1)·u)`.
     pub fn sigma(&self, k: usize) -> f64 {
         let u = 1.0 - k as f64 / self.train_timesteps as f64;
         self.train_shift * u / (1.0 + (self.train_shift - 1.0) * u)
     }
-
-    /// One σ per sample of a batch, the table entry drawn uniformly.
-    fn draw_sigmas(&self, rng: &mut ChaCha8Rng) -> Vec<f64> {
-        (0..self.batch).map(|_| self.sigma(rng.random_range(0..self.train_timesteps))).collect()
-    }
-}
-
-/// One point of the loss curve: means over the last `log_every` steps.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LossPoint {
-    pub step: usize,
-    /// `video_weight·video + action_weight·action`.
-    pub loss: f64,
-    pub video: f64,
-    pub action: f64,
-    pub lr: f64,
-    pub seconds: f64,
 }
 
 /// What a run produced besides the weights.
@@ -177,19 +121,8 @@ pub struct TrainReport {
     pub task: TaskConfig,
     pub motus: MotusSpec,
     pub train: TrainConfig,
-    pub parameters: usize,
-    pub clips: usize,
-    pub demo_success_rate: f64,
-    /// The image-latent standardisation fitted on the demonstration frames.
-    pub stats: LatentStats,
-    pub curve: Vec<LossPoint>,
-    /// Steps actually run (fewer than `train.steps` only when `max_seconds` stopped it).
-    pub steps_done: usize,
-    pub seconds: f64,
-    /// Mean seconds per step after the first (the first includes the lazy allocations).
-    pub seconds_per_step: f64,
-    pub threads: usize,
-    pub device: String,
+    #[serde(flatten)]
+    pub run: RunReport,
 }
 
 /// The initial value of a Motus parameter (module docs).
@@ -229,12 +162,6 @@ pub fn pos_table(rows: usize, dim: usize, device: &Device) -> candle_core::Resul
     Tensor::from_vec(v, (1, rows, dim), device)
 }
 
-/// The mean losses of a batch.
-pub struct Losses {
-    pub video: Tensor,
-    pub action: Tensor,
-}
-
 /// A trainable model: the real [`Motus`] built from a `VarMap` (official key names
 /// `video_model.wan_model.…`, `action_expert.…`, `und_expert.…`).
 pub struct Trainable {
@@ -253,10 +180,6 @@ impl Trainable {
         Ok(Self { varmap, model })
     }
 
-    pub fn parameters(&self) -> usize {
-        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
-    }
-
     /// The joint flow-matching losses (module docs) of `batch` with und features `vlm`, at the
     /// per-sample `sigma_video` and `sigma_action`, noise `eps_video` like the video (its
     /// frame 0 unused) and `eps_action` like the actions: one network call over the batch.
@@ -271,18 +194,11 @@ impl Trainable {
     ) -> candle_core::Result<Losses> {
         let (x0, a0) = (&batch.video, &batch.actions);
         let t = x0.dim(2)?;
-        let per_sample = |sigma: &[f64], rank: usize| {
-            let mut shape = vec![1; rank];
-            shape[0] = sigma.len();
-            Tensor::from_vec(sigma.iter().map(|&s| s as f32).collect::<Vec<_>>(), shape, x0.device())
-        };
-        let noised =
-            |x: &Tensor, eps: &Tensor, sigma: &Tensor| x.broadcast_mul(&(1.0 - sigma)?)? + eps.broadcast_mul(sigma)?;
         // x_σ with the clean observation latent as frame 0 (teacher forcing)
         let c0 = x0.narrow(2, 0, 1)?;
-        let video = noised(x0, eps_video, &per_sample(sigma_video, 5)?)?;
+        let video = noised(x0, eps_video, sigma_video)?;
         let video = Tensor::cat(&[&c0, &video.narrow(2, 1, t - 1)?], 2)?;
-        let action = noised(a0, eps_action, &per_sample(sigma_action, 3)?)?;
+        let action = noised(a0, eps_action, sigma_action)?;
         let text = Arc::new(self.model.text_context(&batch.text)?);
         let cond = self.model.condition(vlm, text, &batch.proprio, &c0, t)?;
         let (h, _) = self.model.embed(&MotusInput { video, action, t_video: 0.0, t_action: 0.0 }, &cond)?;
@@ -319,7 +235,6 @@ pub fn train(
     let started = Instant::now();
     let cfg = spec.motus_config();
     let demos = Demonstrations::record(task, &spec.clip_layout(), tc.episodes, tc.stats_episodes)?;
-    let clips = demos.clips();
     let vlm = spec.latent_vlm(task, device).map_err(|e| TrainError::Invalid(e.to_string()))?;
     let mut model = Trainable::new(&cfg, device, tc.seed)?;
     if let Some(path) = &tc.init {
@@ -327,56 +242,29 @@ pub fn train(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x3075_0001);
     let mut curve = Vec::new();
-    let normal = |rng: &mut ChaCha8Rng, shape: &[usize]| -> candle_core::Result<Tensor> {
-        let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-        Tensor::from_vec(v, shape, device)
-    };
+    let sigma = |rng: &mut ChaCha8Rng| tc.sigma(rng.random_range(0..tc.train_timesteps));
     let end = training::optimize(
         &model.varmap,
         &[POS_EMBEDDING],
         &tc.optimization(),
         started,
         |_| {
-            let picks: Vec<(usize, usize)> = (0..tc.batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
-            let batch = demos.batch(&picks, device)?;
+            let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } =
+                StepDraw::new(&mut rng, &demos, tc.batch, sigma, device)?;
             let features = batch_features(&vlm, &batch)?;
-            let (sigma_video, sigma_action) = (tc.draw_sigmas(&mut rng), tc.draw_sigmas(&mut rng));
-            let eps_video = normal(&mut rng, batch.video.dims())?;
-            let eps_action = normal(&mut rng, batch.actions.dims())?;
             let Losses { video, action } =
                 model.losses(&batch, &features, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
             let loss = ((&video * tc.video_weight)? + (&action * tc.action_weight)?)?;
             Ok::<_, TrainError>(StepLosses { loss, logged: [video, action] })
         },
         |p| {
-            let [video, action] = p.means;
-            let point = LossPoint {
-                step: p.step,
-                loss: tc.video_weight * video + tc.action_weight * action,
-                video,
-                action,
-                lr: p.lr,
-                seconds: p.seconds,
-            };
+            let point = LossPoint::new(&p, [tc.video_weight, tc.action_weight]);
             progress(&point);
             curve.push(point);
         },
     )?;
-    let report = TrainReport {
-        task: task.clone(),
-        motus: spec.clone(),
-        train: tc.clone(),
-        parameters: model.parameters(),
-        clips: clips.len(),
-        demo_success_rate: demos.success_rate(),
-        stats: demos.code().stats().clone(),
-        curve,
-        steps_done: end.steps_done,
-        seconds: started.elapsed().as_secs_f64(),
-        seconds_per_step: end.seconds_per_step,
-        threads: candle_core::utils::get_num_threads(),
-        device: wamachine_core::device::name(device),
-    };
+    let run = RunReport::new(&model.varmap, &demos, curve, end, started, device);
+    let report = TrainReport { task: task.clone(), motus: spec.clone(), train: tc.clone(), run };
     Ok((model, report))
 }
 
