@@ -43,7 +43,8 @@ cp "$CUPTI/lib/libcupti.so.13" /tmp/wam-pack/
 # the trainers go to .gpu-train/ (carry it only for train.sh): with it, .gpu/ and the tracked tree
 # no longer fit one call's 64 MiB
 rm -rf .gpu .gpu-train && mkdir -p .gpu .gpu-train
-for d in /.gpu/ /.gpu-train/; do grep -qxF "$d" .git/info/exclude 2>/dev/null || echo "$d" >> .git/info/exclude; done
+exclude="$(git rev-parse --git-path info/exclude)"   # a worktree's .git is a file
+for d in /.gpu/ /.gpu-train/; do grep -qxF "$d" "$exclude" 2>/dev/null || echo "$d" >> "$exclude"; done
 for f in /tmp/wam-pack/*; do
   case "$(basename "$f")" in train-*) continue ;; esac
   xz -T2 -6 -c "$f" > ".gpu/$(basename "$f").xz"
