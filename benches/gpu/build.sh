@@ -78,7 +78,7 @@ PY
 du -sh /tmp/gpu-bin | cut -f1 | sed 's/^/unpacked to \/tmp\/gpu-bin: /'
 UNPACK
 cp benches/gpu/run.sh benches/gpu/compare.sh benches/gpu/kprof.py .gpu/
-cp .gpu/unpack.sh benches/gpu/train.sh benches/gpu/depth-runs.tsv benches/gpu/full-depth-runs.tsv .gpu-train/
+cp .gpu/unpack.sh benches/gpu/train.sh benches/gpu/*-runs.tsv .gpu-train/
 { echo "built: $(date -u +%FT%TZ) from $(git rev-parse --short HEAD) + working tree";
   sha256sum /tmp/wam-pack/* | sed 's|/tmp/wam-pack/||'; } > .gpu/BUILD_INFO
 du -sh .gpu .gpu-train
