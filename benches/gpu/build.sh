@@ -56,7 +56,7 @@ done
 # .gpu-train/ also holds what train.sh and train-profile.sh need, so that they run with that
 # folder alone
 for f in libkernelprof.so libcupti.so.13; do xz -T2 -6 -c "/tmp/wam-pack/$f" > ".gpu-train/$f.xz"; done
-cp benches/gpu/train-profile.sh benches/gpu/kprof.py .gpu-train/
+cp benches/gpu/train-profile.sh benches/gpu/kprof.py benches/gpu/same_weights.py .gpu-train/
 cat > .gpu/unpack.sh <<'UNPACK'
 #!/usr/bin/env bash
 set -e

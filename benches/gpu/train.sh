@@ -8,10 +8,13 @@
 # `train-fastwam` or `train-motus`); `#` lines are comments; TRAIN_ONLY="NAME ..." keeps only the
 # named runs. The runs share the card, which costs each of them (runs 24 and 25: time-sliced
 # contexts):
+#   0. on CUDA (unless TRAIN_EAGER=1), a check of the captured training step per trainer: a
+#      12-step run of a 4-layer model eagerly (TRAIN_EAGER=1) and one replaying the captured
+#      step, from the same seed, whose weights must agree (same_weights.py); a trainer that
+#      fails it runs its lines eagerly;
 #   1. a 20-step smoke run of every recipe, all at once, measures each one's seconds per step
-#      with the others beside it (TRAIN_PROFILE: its log splits each step into data, forward and
-#      backward + optimizer);
-#   2. every run then takes the steps that fit what is left of the budget (a multiple of 100,
+#      with the others beside it (the steps as the run takes them: captured unless eager);
+#   2. every run then takes the steps that fit what is left of the budget (a multiple of 25,
 #      at most the recipe's own `max_steps` field if the TSV's JSON has one — a field of this
 #      script, removed before the JSON reaches train-tiny); the step count actually run lands in
 #      its train.json, and max_seconds stops it (the report says so) if the estimate was wrong.
@@ -63,9 +66,35 @@ if [ -n "${TRAIN_BESIDE:-}" ]; then
   bash -c "$TRAIN_BESIDE" > "$OUT/beside.log" 2>&1 &
   beside=$!; echo "== beside the runs: $TRAIN_BESIDE"
 fi
+# 0. the captured step against the eager one, per trainer of the runs
+declare -A EAGER=()
+if [ "$DEVICE" = cuda ] && [ "${TRAIN_EAGER:-0}" != 1 ]; then
+  checks=()
+  for b in $(printf '%s\n' "${bins[@]}" | sort -u); do
+    t=$(basename "$b")
+    if [ "$t" = train-tiny ]; then size=(--tiny '{"num_blocks":4}'); else size=(--spec '{"num_layers":4}'); fi
+    small='{"steps":12,"batch":16,"episodes":100,"log_every":4,"warmup":2}'
+    TRAIN_EAGER=1 "$b" --out "/tmp/check-$t-eager" --device cuda "${size[@]}" --train "$small" > "$OUT/check-$t-eager.log" 2>&1 &
+    checks+=("$!")
+    "$b" --out "/tmp/check-$t-graph" --device cuda "${size[@]}" --train "$small" > "$OUT/check-$t-graph.log" 2>&1 &
+    checks+=("$!")
+  done
+  wait "${checks[@]}"
+  for b in $(printf '%s\n' "${bins[@]}" | sort -u); do
+    t=$(basename "$b")
+    grep -h "CUDA graph" "$OUT/check-$t-graph.log" | sed "s/^/== $t: /"
+    if r=$(python3 "$here/same_weights.py" "/tmp/check-$t-eager/weights.safetensors" "/tmp/check-$t-graph/weights.safetensors" 1e-2 2>&1) \
+       && grep -q "replay one CUDA graph" "$OUT/check-$t-graph.log"; then
+      echo "== $t: captured step checked against the eager one: $r"
+    else
+      EAGER[$t]=1; echo "== $t: runs eagerly (the captured step did not check out: $r)"
+    fi
+  done
+fi
+run_env() { [ -n "${EAGER[$(basename "$1")]:-}" ] && echo TRAIN_EAGER=1 || echo TRAIN_EAGER=${TRAIN_EAGER:-0}; }
 for i in "${!names[@]}"; do
   # shellcheck disable=SC2086
-  TRAIN_PROFILE=1 "${bins[$i]}" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
+  env "$(run_env "${bins[$i]}")" "${bins[$i]}" --out "/tmp/smoke-${names[$i]}" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
     --train "$(merge "${trains[$i]}" '{"steps":20,"log_every":10,"episodes":3000,"warmup":10}')" \
     > "$OUT/${names[$i]}-smoke.log" 2>&1 &
   smokes+=("$!")
@@ -81,13 +110,13 @@ curve = json.load(open(sys.argv[1]))[-1]["curve"]
 per_step = (curve[-1]["seconds"] - curve[-2]["seconds"]) / (curve[-1]["step"] - curve[-2]["step"])
 left, cap = float(sys.argv[2]), json.loads(sys.argv[3]).get("max_steps", 10**9)
 usable = left - 40                  # demonstrations of the recipe's episodes, loading, saving
-steps = min(cap, int(usable / (per_step * 1.05)) // 25 * 25)
+steps = min(cap, int(usable / (per_step * 1.25)) // 25 * 25)
 print(max(steps, 25), int(left - 15), f"{per_step:.3f}")
 PY
 ) || { echo "== $n: smoke run failed (see $n-smoke.log)"; tail -5 "$OUT/$n-smoke.log"; continue; }
   echo "== $n: ${per_step} s per step beside the others; ${left} s left -> ${steps} steps (max_seconds ${max_s})"
   # shellcheck disable=SC2086
-  "${bins[$i]}" --out "$OUT/$n" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
+  env "$(run_env "${bins[$i]}")" "${bins[$i]}" --out "$OUT/$n" --device "$DEVICE" ${extras[$i]} ${sizes[$i]%% *} "${sizes[$i]#* }" \
     --train "$(merge "${trains[$i]}" "{\"steps\":$steps,\"max_seconds\":$max_s}")" > "$OUT/$n.log" 2>&1 &
   pids+=("$!:$n")
 done

@@ -1,5 +1,6 @@
-//! CUDA-only runtime utilities (feature `cuda`): the CUDA-event DiT timer, GPU memory
-//! reporting, CUDA-graph capture of fixed-shape steps, and a spin kernel for device-bound timing.
+//! CUDA-only runtime utilities (feature `cuda-runtime`): the CUDA-event DiT timer, GPU memory
+//! reporting, CUDA-graph capture of fixed-shape steps, and (feature `cuda`, our kernels) a spin
+//! kernel for device-bound timing.
 
 use std::sync::Arc;
 
@@ -31,12 +32,14 @@ pub fn cuda_device(device: &Device) -> Result<&CudaDevice> {
 /// Enqueues a kernel that keeps the GPU busy for `ms` milliseconds, then returns at once.
 /// Queued before a region, it lets the host enqueue the whole region before the GPU reaches it,
 /// so events time the kernels without launch gaps.
+#[cfg(feature = "cuda")]
 pub fn spin(device: &Device, ms: f64) -> Result<()> {
     crate::nn::cuda_kernels::spin(device, (ms * 1e6) as u64)
 }
 
 /// Enqueues an empty kernel named `dit_span_begin` (`begin`) or `dit_span_end`, so that a
 /// kernel trace (benches/gpu/kernelprof.c) shows where the DiT spans are.
+#[cfg(feature = "cuda")]
 pub fn span_marker(device: &Device, begin: bool) -> Result<()> {
     crate::nn::cuda_kernels::span_marker(device, begin)
 }
@@ -282,17 +285,30 @@ impl GraphStep {
     /// kernels, caches the small parameter uploads, lets cuBLAS pick its algorithms), then
     /// captures one call on the device's stream (thread-local capture mode).
     pub fn capture(device: &Device, warmup: usize, mut step: impl FnMut() -> Result<Vec<Tensor>>) -> Result<Self> {
+        let last = {
+            let _cache = param_cache(device)?;
+            let mut last = Vec::new();
+            for _ in 0..warmup.max(1) {
+                last = step()?;
+            }
+            last
+        };
+        Self::capture_warmed(device, &last, step)
+    }
+
+    /// Captures one call of `step`, which has already run eagerly with the small-upload cache
+    /// on ([`param_cache`]) and returned tensors shaped like `like`.
+    pub fn capture_warmed(
+        device: &Device,
+        like: &[Tensor],
+        step: impl FnOnce() -> Result<Vec<Tensor>>,
+    ) -> Result<Self> {
         let dev = cuda_device(device)?;
-        let _cache = dev.enable_cuda_graph_htod_cache();
-        let mut last = Vec::new();
-        for _ in 0..warmup.max(1) {
-            last = step()?;
-        }
+        let _cache = param_cache(device)?;
         // in each result's memory order: the copies into them are dense passes, which upload no
         // layout parameters (the warm-up never ran them, so a strided copy would miss candle's
         // parameter cache during capture)
-        let outputs = last.iter().map(crate::layout::zeros_in_order).collect::<Result<Vec<_>>>()?;
-        drop(last);
+        let outputs = like.iter().map(crate::layout::zeros_in_order).collect::<Result<Vec<_>>>()?;
         device.synchronize()?;
         let stream = dev.cuda_stream();
         stream.begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).map_err(err)?;

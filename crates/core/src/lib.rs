@@ -9,16 +9,16 @@
 //! - [`golden`]: comparison of computed tensors with the official-code golden vectors;
 //!   [`json`]: typed config reads whose errors name the field.
 //! - [`layout`]: memory order of strided views; [`device`]: `cpu` / `cuda[:N]` device selection; [`op_times`]: op-level GPU time breakdown;
-//!   `cuda` (feature `cuda`): CUDA-event timer, GPU memory, CUDA-graph capture; `graphs`
-//!   (feature `cuda`): a branch's layer segments replayed as CUDA graphs; [`segments`]: the
+//!   `cuda` (feature `cuda-runtime`): CUDA-event timer, GPU memory, CUDA-graph capture; `graphs`
+//!   (feature `cuda-runtime`): a branch's layer segments replayed as CUDA graphs; [`segments`]: the
 //!   same, or eager, in every build.
 pub mod checkpoint;
-#[cfg(feature = "cuda")]
+#[cfg(feature = "cuda-runtime")]
 pub mod cuda;
 pub mod device;
 pub mod dit;
 pub mod golden;
-#[cfg(feature = "cuda")]
+#[cfg(feature = "cuda-runtime")]
 pub mod graphs;
 pub mod hidden;
 pub mod json;

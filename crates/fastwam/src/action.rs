@@ -158,9 +158,10 @@ impl ActionDit {
     }
 
     /// Training: the time rows of every sample of a batch at its own timestep `ts[b]`
-    /// (0..1000): `e_a [B, D_a]`, `m_a [B, 1, 6, D_a]` (one modulation group per sample).
-    pub fn step_per_sample(&self, ts: &[f64]) -> Result<ActionStep> {
-        let time = self.time.forward(ts)?;
+    /// (`ts [B]` f64 on the device, 0..1000): `e_a [B, D_a]`, `m_a [B, 1, 6, D_a]` (one
+    /// modulation group per sample).
+    pub fn step_per_sample(&self, ts: &Tensor) -> Result<ActionStep> {
+        let time = self.time.forward_tensor(ts)?;
         Ok(ActionStep { e: time.embedding().clone(), m: time.projection().unsqueeze(1)? })
     }
 

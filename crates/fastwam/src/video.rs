@@ -10,7 +10,7 @@ use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::wan::{Block, BlockDims, Head, Mlp, PatchEmbedding, TimeEmbedding};
-use wamachine_core::nn::{unpatchify, Activation, KvCache, Patch, RopeTable};
+use wamachine_core::nn::{unpatchify, Activation, KvCache, Memo, Patch, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
 use crate::cache::PrefillCache;
@@ -173,6 +173,8 @@ pub struct VideoDit {
     time: TimeEmbedding,
     blocks: Vec<Block>,
     head: Head,
+    /// The RoPE table and attention mask of every patch grid seen so far.
+    grid_tables: Memo<(usize, usize, usize), (RopeTable, Option<Tensor>)>,
     cfg: VideoConfig,
 }
 
@@ -190,6 +192,7 @@ impl VideoDit {
             time: TimeEmbedding::new(cfg.freq_dim, cfg.hidden_dim, vb.clone())?,
             blocks,
             head: Head::new(cfg.hidden_dim, cfg.out_dim * cfg.patch_volume(), cfg.eps, "head", vb.pp("head"))?,
+            grid_tables: Memo::new(16),
             cfg: cfg.clone(),
         })
     }
@@ -204,13 +207,16 @@ impl VideoDit {
         let grid = self.patch_embedding.patch().grid(latent.0, latent.1, latent.2)?;
         let c = self.text_embedding.forward(context)?;
         let cross = self.blocks.iter().map(|b| b.cross_attn().context_kv(&c)).collect::<Result<_>>()?;
-        let tokens = grid.0 * grid.1 * grid.2;
+        let (rope, mask) = self.grid_tables.get_or_build(grid, || {
+            let tokens = grid.0 * grid.1 * grid.2;
+            Ok((video_rope(self.cfg.head_dim, grid, device)?, video_additive_mask(tokens, grid.1 * grid.2, device)?))
+        })?;
         let t0 = self.time.forward(&[0.0])?;
         Ok(VideoCondition {
             context: c,
             cross,
-            rope: video_rope(self.cfg.head_dim, grid, device)?,
-            mask: video_additive_mask(tokens, grid.1 * grid.2, device)?,
+            rope,
+            mask,
             latent,
             grid,
             e0: t0.embedding().clone(),
@@ -240,10 +246,11 @@ impl VideoDit {
     }
 
     /// Training: the per-frame time rows of every sample of a batch at its own timestep
-    /// `ts[b]` (frame 0 at t = 0): `e_v [B, F, D]`, `m_v [B, F, 6, D]`; no `frame_timesteps`.
-    pub fn step_per_sample(&self, ts: &[f64], cond: &VideoCondition) -> Result<VideoStep> {
-        let (b, frames, d) = (ts.len(), cond.grid.0, self.cfg.hidden_dim);
-        let time = self.time.forward(ts)?;
+    /// `ts[b]` (`ts [B]` f64 on the device, 0..1000; frame 0 at t = 0): `e_v [B, F, D]`,
+    /// `m_v [B, F, 6, D]`; no `frame_timesteps`.
+    pub fn step_per_sample(&self, ts: &Tensor, cond: &VideoCondition) -> Result<VideoStep> {
+        let (b, frames, d) = (ts.elem_count(), cond.grid.0, self.cfg.hidden_dim);
+        let time = self.time.forward_tensor(ts)?;
         let e0 = cond.e0.unsqueeze(0)?.broadcast_as((b, 1, d))?;
         let m0 = cond.m0.unsqueeze(0)?.broadcast_as((b, 1, 6, d))?;
         let (e, m) = if frames == 1 {

@@ -70,6 +70,11 @@ impl ActionExpert {
         self.time.forward(ts)
     }
 
+    /// The same of the timesteps `t [B]` already on the device (f64; a training batch's draws).
+    pub(crate) fn time_tensor(&self, t: &Tensor) -> Result<TimeCond> {
+        self.time.forward_tensor(t)
+    }
+
     /// Decoder output for every action-expert token `[B, 1+N+R, action_dim]` (spec §6).
     pub(crate) fn decode(&self, h: &Tensor, time: &TimeCond) -> Result<Tensor> {
         self.decoder.forward(h, time.embedding())

@@ -9,7 +9,7 @@ use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::GraphInput;
 use wamachine_core::nn::wan::TimeCond;
-use wamachine_core::nn::{RopeAxis, RopeFreqs, RopePairing, RopeTable};
+use wamachine_core::nn::{Memo, RopeAxis, RopeFreqs, RopePairing, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
 use crate::action_expert::ActionExpert;
@@ -97,6 +97,8 @@ pub struct Motus {
     video: WanModel,
     action: ActionExpert,
     und: UndExpert,
+    /// The video RoPE tables of the patch grids seen so far.
+    ropes: Memo<(usize, usize, usize), RopeTable>,
 }
 
 impl Motus {
@@ -109,6 +111,7 @@ impl Motus {
             video: WanModel::new(cfg, vb.pp("video_model.wan_model"))?,
             action: ActionExpert::new(cfg, vb.pp("action_expert"))?,
             und: UndExpert::new(cfg, vb.pp("und_expert"))?,
+            ropes: Memo::new(16),
         })
     }
 
@@ -170,13 +173,10 @@ impl Motus {
             }
         }
         let grid = self.video.patch().grid(latent_frames, h, w)?;
-        let rope = RopeTable::grid_3d(
-            video_rope_axes(self.cfg.head_dim()),
-            grid,
-            RopeFreqs::F64,
-            RopePairing::Interleaved,
-            cond_latent.device(),
-        )?;
+        let rope = self.ropes.get_or_build(grid, || {
+            let axes = video_rope_axes(self.cfg.head_dim());
+            RopeTable::grid_3d(axes, grid, RopeFreqs::F64, RopePairing::Interleaved, cond_latent.device())
+        })?;
         Ok(Condition {
             text,
             und,
@@ -189,16 +189,21 @@ impl Motus {
     }
 
     /// Training: the step context of a batch whose samples each have their own timesteps
-    /// `t_video[b]`, `t_action[b]` (0..1000 scale): one time row per sample and expert, read as
-    /// that sample's modulation group (`e [B, 1, D]`, `m [B, 1, 6, D]`). With it, `blocks` and
-    /// `output` give every sample what a forward at its own timesteps gives.
-    pub fn step_per_sample(&self, t_video: &[f64], t_action: &[f64]) -> Result<StepContext> {
-        if t_video.len() != t_action.len() {
-            candle_core::bail!("{} video timesteps for {} action timesteps", t_video.len(), t_action.len());
+    /// `t_video[b]`, `t_action[b]` (`[B]` f64 on the device, 0..1000 scale): one time row per
+    /// sample and expert, read as that sample's modulation group (`e [B, 1, D]`,
+    /// `m [B, 1, 6, D]`). With it, `blocks` and `output` give every sample what a forward at
+    /// its own timesteps gives.
+    pub fn step_per_sample(&self, t_video: &Tensor, t_action: &Tensor) -> Result<StepContext> {
+        if t_video.dims().len() != 1 || t_video.dims() != t_action.dims() {
+            candle_core::bail!(
+                "video timesteps {:?} for action timesteps {:?}: want [B] each",
+                t_video.dims(),
+                t_action.dims()
+            );
         }
         Ok(StepContext {
-            video: self.video.time(t_video)?.per_sample()?,
-            action: self.action.time(t_action)?.per_sample()?,
+            video: self.video.time_tensor(t_video)?.per_sample()?,
+            action: self.action.time_tensor(t_action)?.per_sample()?,
         })
     }
 

@@ -55,6 +55,11 @@ impl WanModel {
         self.time.forward(ts)
     }
 
+    /// The same of the timesteps `t [B]` already on the device (f64; a training batch's draws).
+    pub(crate) fn time_tensor(&self, t: &Tensor) -> Result<TimeCond> {
+        self.time.forward_tensor(t)
+    }
+
     /// Text context `C = Lin(GELU(Lin(T5_pad)))` `[B, text_len, D]` of the umT5 output
     /// `[B, L_txt, text_dim]` (real tokens only), zero-padded to `text_len` (spec §4.4).
     pub(crate) fn context(&self, t5: &Tensor) -> Result<Tensor> {

@@ -166,7 +166,8 @@ fn per_sample_timesteps_give_each_sample_its_own_forward() {
     let (cond, input) = raw.build(&model);
     let (t_video, t_action) = ([900.0, 250.0], [100.0, 700.0]);
     let (h, _) = model.embed(&input, &cond).unwrap();
-    let ctx = model.step_per_sample(&t_video, &t_action).unwrap();
+    let per_sample = |t: &[f64]| Tensor::new(t, &Device::Cpu).unwrap();
+    let ctx = model.step_per_sample(&per_sample(&t_video), &per_sample(&t_action)).unwrap();
     let out = model.output(model.blocks(h, 0..6, &ctx, &cond).unwrap(), &ctx, &cond).unwrap();
     for b in 0..2 {
         let (cond_b, input_b) = raw.sample(b).build(&model);
@@ -174,8 +175,8 @@ fn per_sample_timesteps_give_each_sample_its_own_forward() {
         assert!(rel_l2(&o.video, &out.video.narrow(0, b, 1).unwrap()) < 1e-6, "video sample {b}");
         assert!(rel_l2(&o.action_tokens, &out.action_tokens.narrow(0, b, 1).unwrap()) < 1e-6, "action sample {b}");
     }
-    let err = model.step_per_sample(&t_video, &[1.0]).unwrap_err().to_string();
-    assert!(err.contains("2 video timesteps for 1 action timesteps"), "{err}");
+    let err = model.step_per_sample(&per_sample(&t_video), &per_sample(&[1.0])).unwrap_err().to_string();
+    assert!(err.contains("video timesteps [2] for action timesteps [1]"), "{err}");
 }
 
 #[test]

@@ -19,11 +19,12 @@ use crate::training::{CurvePoint, LoopEnd};
 
 /// One training step's draws, in this order from one rng: `batch` clips, each uniform over every
 /// clip; σ of the video, then of the actions, one per sample; the noise ε like the video, then
-/// like the actions.
+/// like the actions. All of it is on the device (σ as `[B]` f64): a captured step reads it from
+/// buffers.
 pub struct StepDraw {
     pub batch: ClipBatch,
-    pub sigma_video: Vec<f64>,
-    pub sigma_action: Vec<f64>,
+    pub sigma_video: Tensor,
+    pub sigma_action: Tensor,
     pub eps_video: Tensor,
     pub eps_action: Tensor,
 }
@@ -40,11 +41,49 @@ impl StepDraw {
         let clips = demos.clips();
         let picks: Vec<(usize, usize)> = (0..batch).map(|_| clips[rng.random_range(0..clips.len())]).collect();
         let clip_batch = demos.batch(&picks, device)?;
-        let sigma_video = (0..batch).map(|_| sigma(rng)).collect();
-        let sigma_action = (0..batch).map(|_| sigma(rng)).collect();
+        let sigma_video: Vec<f64> = (0..batch).map(|_| sigma(rng)).collect();
+        let sigma_action: Vec<f64> = (0..batch).map(|_| sigma(rng)).collect();
         let eps_video = standard_normal(rng, clip_batch.video.dims(), device)?;
         let eps_action = standard_normal(rng, clip_batch.actions.dims(), device)?;
-        Ok(Self { batch: clip_batch, sigma_video, sigma_action, eps_video, eps_action })
+        Self::from_parts(clip_batch, &sigma_video, &sigma_action, eps_video, eps_action)
+    }
+
+    /// The draw of these σ (one per sample) and noises.
+    pub fn from_parts(
+        batch: ClipBatch,
+        sigma_video: &[f64],
+        sigma_action: &[f64],
+        eps_video: Tensor,
+        eps_action: Tensor,
+    ) -> candle_core::Result<Self> {
+        let device = batch.video.device();
+        let (sigma_video, sigma_action) = (Tensor::new(sigma_video, device)?, Tensor::new(sigma_action, device)?);
+        Ok(Self { batch, sigma_video, sigma_action, eps_video, eps_action })
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl wamachine_core::graphs::GraphInput for StepDraw {
+    fn tensors(&self) -> Vec<&Tensor> {
+        let ClipBatch { video, text, proprio, actions } = &self.batch;
+        vec![video, text, proprio, actions, &self.sigma_video, &self.sigma_action, &self.eps_video, &self.eps_action]
+    }
+
+    fn deep_copy(&self) -> candle_core::Result<Self> {
+        use wamachine_core::graphs::fresh;
+        let ClipBatch { video, text, proprio, actions } = &self.batch;
+        Ok(Self {
+            batch: ClipBatch {
+                video: fresh(video)?,
+                text: fresh(text)?,
+                proprio: fresh(proprio)?,
+                actions: fresh(actions)?,
+            },
+            sigma_video: fresh(&self.sigma_video)?,
+            sigma_action: fresh(&self.sigma_action)?,
+            eps_video: fresh(&self.eps_video)?,
+            eps_action: fresh(&self.eps_action)?,
+        })
     }
 }
 
@@ -55,12 +94,17 @@ fn standard_normal(rng: &mut ChaCha8Rng, shape: &[usize], device: &Device) -> ca
 }
 
 /// The flow-matching interpolation `x_σ = (1 − σ)·x₀ + σ·ε` of a batch `x0 [B, …]` and its noise
-/// `eps`, σ per sample (`sigma [B]`).
-pub fn noised(x0: &Tensor, eps: &Tensor, sigma: &[f64]) -> candle_core::Result<Tensor> {
+/// `eps`, σ per sample (`sigma [B]`, f64, rounded to f32).
+pub fn noised(x0: &Tensor, eps: &Tensor, sigma: &Tensor) -> candle_core::Result<Tensor> {
     let mut shape = vec![1; x0.rank()];
-    shape[0] = sigma.len();
-    let sigma = Tensor::from_vec(sigma.iter().map(|&s| s as f32).collect::<Vec<_>>(), shape, x0.device())?;
+    shape[0] = sigma.elem_count();
+    let sigma = sigma.to_dtype(candle_core::DType::F32)?.reshape(shape)?;
     x0.broadcast_mul(&(1.0 - &sigma)?)? + eps.broadcast_mul(&sigma)?
+}
+
+/// The timesteps `t = 1000·σ` (f64) of per-sample σ.
+pub fn timesteps(sigma: &Tensor) -> candle_core::Result<Tensor> {
+    sigma.affine(1000.0, 0.0)
 }
 
 /// The mean losses of a batch.
@@ -107,6 +151,10 @@ pub struct RunReport {
     pub seconds_per_step: f64,
     pub threads: usize,
     pub device: String,
+    /// Whether the steps after the first replayed one captured CUDA graph (false in the
+    /// stages that predate the field).
+    #[serde(default)]
+    pub captured_step: bool,
 }
 
 impl RunReport {
@@ -131,6 +179,7 @@ impl RunReport {
             seconds_per_step: end.seconds_per_step,
             threads: candle_core::utils::get_num_threads(),
             device: wamachine_core::device::name(device),
+            captured_step: end.captured,
         }
     }
 }

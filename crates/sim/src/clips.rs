@@ -171,6 +171,7 @@ impl ClipLayout {
 
 /// A batch of clips: video latents `[B, C, T, H, W]` (frame 0 the observation), the goal's text
 /// context `[B, M, Dc]`, the proprio at the clip's start `[B, P]`, actions `[B, horizon, A]`.
+#[derive(Clone)]
 pub struct ClipBatch {
     pub video: Tensor,
     pub text: Tensor,

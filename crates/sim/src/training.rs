@@ -110,7 +110,9 @@ impl Flat {
 /// (rank ≥ 2) and none on the vectors (biases, norm weights, modulation tables of rank 1); with
 /// bias corrections `m̂ = m/(1 − β₁ᵗ)`, `v̂ = v/(1 − β₂ᵗ)`:
 /// `θ ← θ·(1 − lr·λ) − lr·m̂/(√v̂ + ε)`, candle_nn's `AdamW` op for op. A variable without a
-/// gradient takes a zero one.
+/// gradient takes a zero one. The numbers that change from step to step come as a device
+/// tensor ([`FlatAdamW::next_scalars`]) and the moments are updated in place, so that one
+/// captured update replays every later one.
 pub struct FlatAdamW {
     groups: Vec<AdamGroup>,
     step_t: i32,
@@ -137,8 +139,8 @@ impl FlatAdamW {
             .map(|(vars, weight_decay)| {
                 let device = vars[0].device().clone();
                 let flat = Flat::new(vars);
-                let zeros = Tensor::zeros(flat.len(), candle_core::DType::F32, &device)?;
-                Ok(AdamGroup { flat, weight_decay, m: zeros.clone(), v: zeros })
+                let zeros = || Tensor::zeros(flat.len(), candle_core::DType::F32, &device);
+                Ok(AdamGroup { m: zeros()?, v: zeros()?, flat, weight_decay })
             })
             .collect::<candle_core::Result<_>>()?;
         Ok(Self { groups, step_t: 0 })
@@ -149,31 +151,55 @@ impl FlatAdamW {
         self.groups.iter().map(|g| &g.flat)
     }
 
-    /// One update from `grads`, clipped to the global norm `grad_clip` (0: off:
-    /// `g ← g · min(1, grad_clip / ‖g‖)`), at learning rate `lr`. Returns the norm before
-    /// clipping and each group's new weights (flat).
-    pub fn step(&mut self, grads: &GradStore, lr: f64, grad_clip: f64) -> candle_core::Result<(f64, Vec<Tensor>)> {
-        let mut g: Vec<Tensor> =
-            self.groups.iter().map(|group| group.flat.gradients(grads)).collect::<candle_core::Result<_>>()?;
-        let squares = g.iter().map(|g| g.sqr()?.sum_all()).collect::<candle_core::Result<Vec<_>>>()?;
-        let norm = match squares.len() {
-            0 => 0.0,
-            _ => (Tensor::stack(&squares, 0)?.sum_all()?.to_scalar::<f32>()? as f64).sqrt(),
-        };
-        if grad_clip > 0.0 && norm > grad_clip {
-            g = g.iter().map(|g| g.affine(grad_clip / norm, 0.0)).collect::<candle_core::Result<_>>()?;
-        }
+    /// How many numbers [`FlatAdamW::next_scalars`] returns.
+    pub fn scalar_count(&self) -> usize {
+        3 + self.groups.len()
+    }
+
+    /// Advances the step count t and returns that update's numbers at learning rate `lr`, in
+    /// f32: `[1/(1 − β₁ᵗ), 1/(1 − β₂ᵗ), lr, then 1 − lr·λ of each group]` (computed in f64).
+    pub fn next_scalars(&mut self, lr: f64) -> Vec<f32> {
         self.step_t += 1;
         let scale_m = 1.0 / (1.0 - Self::BETA1.powi(self.step_t));
         let scale_v = 1.0 / (1.0 - Self::BETA2.powi(self.step_t));
+        let decays = self.groups.iter().map(|g| (1.0 - lr * g.weight_decay) as f32);
+        [scale_m as f32, scale_v as f32, lr as f32].into_iter().chain(decays).collect()
+    }
+
+    /// One update from `grads` with the numbers `scalars` of [`FlatAdamW::next_scalars`]
+    /// (`[scalar_count]` on the device), clipped to the global norm `grad_clip` (0: off):
+    /// `g ← g · grad_clip / max(‖g‖, grad_clip)`, the factor in f64. The variables and moments
+    /// change in place. Returns the norm before clipping (f64, on the device) and each group's
+    /// new weights (flat).
+    pub fn step(
+        &mut self,
+        grads: &GradStore,
+        scalars: &Tensor,
+        grad_clip: f64,
+    ) -> candle_core::Result<(Tensor, Vec<Tensor>)> {
+        let scalar = |i: usize| scalars.narrow(0, i, 1);
+        if self.groups.is_empty() {
+            return Ok((Tensor::new(0f64, scalars.device())?, Vec::new()));
+        }
+        let mut g: Vec<Tensor> =
+            self.groups.iter().map(|group| group.flat.gradients(grads)).collect::<candle_core::Result<_>>()?;
+        let squares = g.iter().map(|g| g.sqr()?.sum_all()).collect::<candle_core::Result<Vec<_>>>()?;
+        let norm = Tensor::stack(&squares, 0)?.sum_all()?.to_dtype(candle_core::DType::F64)?.sqrt()?;
+        if grad_clip > 0.0 {
+            let clip = Tensor::new(grad_clip, norm.device())?;
+            let factor = clip.broadcast_div(&norm.maximum(grad_clip)?)?.to_dtype(candle_core::DType::F32)?;
+            g = g.iter().map(|g| g.broadcast_mul(&factor)).collect::<candle_core::Result<_>>()?;
+        }
+        let (scale_m, scale_v, lr) = (scalar(0)?, scalar(1)?, scalar(2)?);
         let mut weights = Vec::with_capacity(self.groups.len());
-        for (group, g) in self.groups.iter_mut().zip(&g) {
+        for (k, (group, g)) in self.groups.iter_mut().zip(&g).enumerate() {
             let m = ((&group.m * Self::BETA1)? + (g * (1.0 - Self::BETA1))?)?;
             let v = ((&group.v * Self::BETA2)? + (g.sqr()? * (1.0 - Self::BETA2))?)?;
-            let adjusted = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + Self::EPS)?)?;
-            let theta = ((group.flat.values()? * (1.0 - lr * group.weight_decay))? - (adjusted * lr)?)?;
+            let adjusted = (m.broadcast_mul(&scale_m)? / (v.broadcast_mul(&scale_v)?.sqrt()? + Self::EPS)?)?;
+            let theta = (group.flat.values()?.broadcast_mul(&scalar(3 + k)?)? - adjusted.broadcast_mul(&lr)?)?;
             group.flat.store(&theta)?;
-            (group.m, group.v) = (m, v);
+            group.m.slice_set(&m, 0, 0)?;
+            group.v.slice_set(&v, 0, 0)?;
             weights.push(theta);
         }
         Ok((norm, weights))
@@ -181,7 +207,8 @@ impl FlatAdamW {
 }
 
 /// Exponential moving average of the optimizer's weights, `w̄ ← d·w̄ + (1 − d)·w` with the
-/// warm-up `d = min(decay, (1 + n)/(10 + n))` at step n; `decay = 0` turns it off.
+/// warm-up `d = min(decay, (1 + n)/(10 + n))` at step n; `decay = 0` turns it off. The averages
+/// change in place.
 pub struct Ema {
     decay: f64,
     averages: Vec<Tensor>,
@@ -194,14 +221,21 @@ impl Ema {
         Ok(Self { decay, averages })
     }
 
-    /// One update from the new weights `FlatAdamW::step` returned.
-    pub fn update(&mut self, step: usize, weights: &[Tensor]) -> candle_core::Result<()> {
+    /// The numbers `[d, 1 − d]` of the update at step `step` (f64, rounded to f32).
+    pub fn factors(&self, step: usize) -> [f32; 2] {
+        let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
+        [d as f32, (1.0 - d) as f32]
+    }
+
+    /// One update from the new weights `FlatAdamW::step` returned, with the numbers `factors`
+    /// of [`Ema::factors`] (`[2]` on the device).
+    pub fn update(&mut self, weights: &[Tensor], factors: &Tensor) -> candle_core::Result<()> {
         if self.decay <= 0.0 {
             return Ok(());
         }
-        let d = self.decay.min((1.0 + step as f64) / (10.0 + step as f64));
-        for (avg, w) in self.averages.iter_mut().zip(weights) {
-            *avg = ((&*avg * d)? + (w * (1.0 - d))?)?;
+        let (d, rest) = (factors.narrow(0, 0, 1)?, factors.narrow(0, 1, 1)?);
+        for (avg, w) in self.averages.iter().zip(weights) {
+            avg.slice_set(&(avg.broadcast_mul(&d)? + w.broadcast_mul(&rest)?)?, 0, 0)?;
         }
         Ok(())
     }
@@ -322,28 +356,52 @@ pub struct CurvePoint<const N: usize> {
     pub seconds: f64,
 }
 
+/// A training step's inputs on the device (the batch and its draws, everything that changes
+/// from one step to the next): on CUDA a captured step reads them from buffers it owns
+/// ([`GraphInput`](wamachine_core::graphs::GraphInput)); elsewhere any value.
+#[cfg(feature = "cuda")]
+pub trait StepInputs: wamachine_core::graphs::GraphInput {}
+#[cfg(feature = "cuda")]
+impl<T: wamachine_core::graphs::GraphInput> StepInputs for T {}
+/// A training step's inputs on the device (on CUDA builds: buffers a captured step reads).
+#[cfg(not(feature = "cuda"))]
+pub trait StepInputs {}
+#[cfg(not(feature = "cuda"))]
+impl<T> StepInputs for T {}
+
 /// How a training loop ended.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LoopEnd {
     /// Steps run (fewer than `steps` only when `max_seconds` stopped the loop).
     pub steps_done: usize,
-    /// Mean seconds per step after the first (the first includes the lazy allocations).
+    /// Mean seconds per step after the first (the first includes the lazy allocations and, on
+    /// CUDA, the capture).
     pub seconds_per_step: f64,
+    /// Whether the steps after the first replayed one captured CUDA graph.
+    pub captured: bool,
 }
 
 /// The training loop over the variables of `varmap` but those named in `frozen` (buffers a
-/// checkpoint stores, held fixed): step k takes the learning rate
-/// [`lr_at`]`(k)`, the losses of `losses(k)`, one AdamW step on `loss` (gradients clipped) and
-/// one EMA update; every `log_every` steps and at the last one a [`CurvePoint`] goes to
-/// `on_point`; the loop stops early once `max_seconds` have passed since `started`. At the end
-/// the variables hold the EMA weights. `TRAIN_PROFILE` set in the environment prints each step's
-/// seconds of its phases, the device's work included ([`StepProfile`]).
-pub fn optimize<const N: usize, E: From<candle_core::Error>>(
+/// checkpoint stores, held fixed): step k takes the learning rate [`lr_at`]`(k)`, the inputs
+/// of `inputs(k)` (uploaded to the device), the losses of `losses(inputs)`, one AdamW step on
+/// `loss` (gradients clipped) and one EMA update; every `log_every` steps and at the last one a
+/// [`CurvePoint`] goes to `on_point`; the loop stops early once `max_seconds` have passed since
+/// `started`. At the end the variables hold the EMA weights.
+///
+/// On CUDA step 0 runs eagerly, then one step — forward, backward, update, EMA — is captured as
+/// a CUDA graph that every later step replays after copying its inputs and numbers into the
+/// graph's buffers: the same kernels without a host launch each. `losses` must then read the
+/// device only through `inputs` (a host upload inside it fails the capture, and the loop goes
+/// on eagerly, saying why). `TRAIN_EAGER=1` in the environment keeps every step eager;
+/// `TRAIN_PROFILE` set too, and it prints each step's seconds of its phases, the device's work
+/// included ([`StepProfile`]).
+pub fn optimize<I: StepInputs, const N: usize, E: From<candle_core::Error> + std::fmt::Display>(
     varmap: &VarMap,
     frozen: &[&str],
     opt: &Optimization,
     started: Instant,
-    mut losses: impl FnMut(usize) -> Result<StepLosses<N>, E>,
+    mut inputs: impl FnMut(usize) -> Result<I, E>,
+    mut losses: impl FnMut(&I) -> Result<StepLosses<N>, E>,
     mut on_point: impl FnMut(CurvePoint<N>),
 ) -> Result<LoopEnd, E> {
     // sorted by name: the flat order, and with it every sum over the variables, is the same in
@@ -355,30 +413,31 @@ pub fn optimize<const N: usize, E: From<candle_core::Error>>(
         named.sort_by_key(|(name, _)| *name);
         named.into_iter().map(|(_, v)| v.clone()).collect()
     };
-    let mut adam = FlatAdamW::new(trainable, opt.weight_decay)?;
-    let mut ema = Ema::new(&adam, opt.ema_decay)?;
+    let device = trainable.first().map_or(Device::Cpu, |v| v.device().clone());
+    let adam = FlatAdamW::new(trainable, opt.weight_decay)?;
+    let ema = Ema::new(&adam, opt.ema_decay)?;
+    let mut update = Update { adam, ema, grad_clip: opt.grad_clip };
     let mut profile = std::env::var_os("TRAIN_PROFILE").is_some().then(StepProfile::default);
+    let eager = std::env::var("TRAIN_EAGER").is_ok_and(|v| v == "1");
+    let mut runner = Runner::new(&device, profile.is_none() && !eager);
     let (mut sums, mut count, mut steps_done, mut after_first) = ([0f64; N], 0usize, 0, None);
     for step in 0..opt.steps {
         let lr = lr_at(opt.lr, opt.min_lr, opt.warmup, opt.steps, step);
+        let x = inputs(step)?;
+        let scalars = update.next_scalars(lr, step);
+        let scalars = Tensor::from_vec(scalars.clone(), scalars.len(), &device)?;
         let mut laps = Laps::new(profile.is_some());
-        let StepLosses { loss, logged } = losses(step)?;
-        laps.lap(loss.device())?;
-        let grads = loss.backward()?;
-        laps.lap(loss.device())?;
-        let (_, weights) = adam.step(&grads, lr, opt.grad_clip)?;
-        laps.lap(loss.device())?;
-        ema.update(step, &weights)?;
-        laps.lap(loss.device())?;
-        steps_done = step + 1;
-        if step == 0 {
-            after_first = Some(Instant::now());
-        }
-        if let Some(p) = profile.as_mut() {
-            p.report(step, &laps.seconds);
-        }
+        let logged = runner.step(&device, &mut update, &mut losses, &x, &scalars, &mut laps)?;
         for (sum, x) in sums.iter_mut().zip(&logged) {
             *sum += x.to_scalar::<f32>()? as f64;
+        }
+        if step == 0 {
+            runner.capture(&device, &mut update, &mut losses, &x, &scalars, &logged);
+            after_first = Some(Instant::now());
+        }
+        steps_done = step + 1;
+        if let Some(p) = profile.as_mut() {
+            p.report(step, &laps.seconds);
         }
         count += 1;
         if steps_done % opt.log_every == 0 || steps_done == opt.steps {
@@ -390,12 +449,178 @@ pub fn optimize<const N: usize, E: From<candle_core::Error>>(
             break;
         }
     }
-    ema.store(&adam)?;
+    update.ema.store(&update.adam)?;
     let seconds_per_step = match after_first {
         Some(t) if steps_done > 1 => t.elapsed().as_secs_f64() / (steps_done - 1) as f64,
         _ => started.elapsed().as_secs_f64(),
     };
-    Ok(LoopEnd { steps_done, seconds_per_step })
+    Ok(LoopEnd { steps_done, seconds_per_step, captured: runner.is_captured() })
+}
+
+/// A loop's optimizer state: AdamW, the EMA and the clip norm.
+struct Update {
+    adam: FlatAdamW,
+    ema: Ema,
+    grad_clip: f64,
+}
+
+impl Update {
+    /// Step `step`'s numbers at learning rate `lr`: AdamW's ([`FlatAdamW::next_scalars`]), then
+    /// the EMA's ([`Ema::factors`]).
+    fn next_scalars(&mut self, lr: f64, step: usize) -> Vec<f32> {
+        let mut s = self.adam.next_scalars(lr);
+        s.extend(self.ema.factors(step));
+        s
+    }
+
+    /// One step on the device: the losses of `inputs`, the backward, the AdamW update and the
+    /// EMA with the step's `scalars`; returns the logged scalars (on the device).
+    fn run<I, const N: usize, E: From<candle_core::Error>>(
+        &mut self,
+        losses: &mut impl FnMut(&I) -> Result<StepLosses<N>, E>,
+        inputs: &I,
+        scalars: &Tensor,
+        laps: &mut Laps,
+    ) -> Result<[Tensor; N], E> {
+        let n = self.adam.scalar_count();
+        let StepLosses { loss, logged } = losses(inputs)?;
+        laps.lap(loss.device())?;
+        let grads = loss.backward()?;
+        laps.lap(loss.device())?;
+        let (_, weights) = self.adam.step(&grads, &scalars.narrow(0, 0, n)?, self.grad_clip)?;
+        laps.lap(loss.device())?;
+        self.ema.update(&weights, &scalars.narrow(0, n, 2)?)?;
+        laps.lap(loss.device())?;
+        Ok(logged)
+    }
+}
+
+/// How the loop runs its steps: eagerly, or, from step 1 on, as one captured CUDA graph.
+struct Runner<I> {
+    /// Capture the step after step 0.
+    #[cfg(feature = "cuda")]
+    capture: bool,
+    #[cfg(feature = "cuda")]
+    graph: Option<CapturedStep<I>>,
+    inputs: std::marker::PhantomData<fn(&I)>,
+}
+
+impl<I: StepInputs> Runner<I> {
+    #[cfg_attr(not(feature = "cuda"), allow(unused_variables))]
+    fn new(device: &Device, capture: bool) -> Self {
+        Self {
+            #[cfg(feature = "cuda")]
+            capture: capture && device.is_cuda(),
+            #[cfg(feature = "cuda")]
+            graph: None,
+            inputs: std::marker::PhantomData,
+        }
+    }
+
+    fn is_captured(&self) -> bool {
+        #[cfg(feature = "cuda")]
+        return self.graph.is_some();
+        #[cfg(not(feature = "cuda"))]
+        false
+    }
+
+    /// One step: the graph's replay, or [`Update::run`] with candle's small-upload cache on.
+    fn step<const N: usize, E: From<candle_core::Error>>(
+        &self,
+        device: &Device,
+        update: &mut Update,
+        losses: &mut impl FnMut(&I) -> Result<StepLosses<N>, E>,
+        inputs: &I,
+        scalars: &Tensor,
+        laps: &mut Laps,
+    ) -> Result<Vec<Tensor>, E> {
+        #[cfg(feature = "cuda")]
+        if let Some(graph) = &self.graph {
+            return Ok(graph.replay(inputs, scalars)?.to_vec());
+        }
+        let _cache = upload_cache(device)?;
+        Ok(update.run(losses, inputs, scalars, laps)?.to_vec())
+    }
+
+    /// After the eager step 0 (its `inputs`, `scalars` and `logged` results): captures the
+    /// step if wished; a failed capture is reported and the steps stay eager.
+    #[cfg_attr(not(feature = "cuda"), allow(unused_variables))]
+    fn capture<const N: usize, E: From<candle_core::Error> + std::fmt::Display>(
+        &mut self,
+        device: &Device,
+        update: &mut Update,
+        losses: &mut impl FnMut(&I) -> Result<StepLosses<N>, E>,
+        inputs: &I,
+        scalars: &Tensor,
+        logged: &[Tensor],
+    ) {
+        #[cfg(feature = "cuda")]
+        if std::mem::take(&mut self.capture) {
+            match CapturedStep::capture(device, update, losses, inputs, scalars, logged) {
+                Ok(graph) => {
+                    eprintln!("training: steps 1.. replay one CUDA graph of the step");
+                    self.graph = Some(graph);
+                }
+                Err(e) => {
+                    eprintln!("training: the step could not be captured as a CUDA graph, the steps run eagerly: {e}")
+                }
+            }
+        }
+    }
+}
+
+/// candle's small-upload cache on this thread (CUDA): the dims and strides every strided op
+/// uploads come from device copies, not from a pageable copy that waits for the stream to drain.
+#[cfg(feature = "cuda")]
+fn upload_cache(device: &Device) -> candle_core::Result<Option<wamachine_core::cuda::ParamCache>> {
+    device.is_cuda().then(|| wamachine_core::cuda::param_cache(device)).transpose()
+}
+
+#[cfg(not(feature = "cuda"))]
+fn upload_cache(_: &Device) -> candle_core::Result<Option<()>> {
+    Ok(None)
+}
+
+/// One training step captured as a CUDA graph: its inputs and numbers live in buffers of its
+/// own, which every replay reads after the new step's values are copied in; its outputs are the
+/// logged scalars.
+#[cfg(feature = "cuda")]
+struct CapturedStep<I> {
+    inputs: I,
+    scalars: Tensor,
+    graph: wamachine_core::cuda::GraphStep,
+}
+
+#[cfg(feature = "cuda")]
+impl<I: StepInputs> CapturedStep<I> {
+    /// Captures [`Update::run`] on buffers shaped like `inputs` and `scalars`, after the eager
+    /// step that returned `logged`.
+    fn capture<const N: usize, E: From<candle_core::Error> + std::fmt::Display>(
+        device: &Device,
+        update: &mut Update,
+        losses: &mut impl FnMut(&I) -> Result<StepLosses<N>, E>,
+        inputs: &I,
+        scalars: &Tensor,
+        logged: &[Tensor],
+    ) -> candle_core::Result<Self> {
+        let (inputs, scalars) = (inputs.deep_copy()?, wamachine_core::graphs::fresh(scalars)?);
+        let graph = wamachine_core::cuda::GraphStep::capture_warmed(device, logged, || {
+            let logged = update.run(losses, &inputs, &scalars, &mut Laps::new(false));
+            Ok(logged.map_err(|e| candle_core::Error::Msg(e.to_string()))?.to_vec())
+        })?;
+        Ok(Self { inputs, scalars, graph })
+    }
+
+    /// Copies `inputs` and `scalars` into the buffers and launches the graph; returns its outputs.
+    fn replay(&self, inputs: &I, scalars: &Tensor) -> candle_core::Result<&[Tensor]> {
+        use wamachine_core::cuda::copy_into;
+        for (buffer, x) in self.inputs.tensors().into_iter().zip(inputs.tensors()) {
+            copy_into(buffer, x)?;
+        }
+        copy_into(&self.scalars, scalars)?;
+        self.graph.replay()?;
+        Ok(self.graph.outputs())
+    }
 }
 
 /// Wall-clock laps of one step's phases; each lap waits for the device's queued work (only when
@@ -529,7 +754,8 @@ mod tests {
                     .collect();
                 Tensor::stack(&terms, 0).unwrap().sum_all().unwrap()
             };
-            flat.step(&loss(&ours).backward().unwrap(), lr, 0.0).unwrap();
+            let scalars = Tensor::new(flat.next_scalars(lr).as_slice(), &Device::Cpu).unwrap();
+            flat.step(&loss(&ours).backward().unwrap(), &scalars, 0.0).unwrap();
             let grads = loss(&theirs).backward().unwrap();
             decayed.step(&grads).unwrap();
             plain.step(&grads).unwrap();
@@ -551,12 +777,14 @@ mod tests {
         let mut ema = Ema::new(&adam, 0.5).unwrap();
         // loss ½‖w‖²: gradient w, norm 5
         let grads = (w.as_tensor().sqr().unwrap().sum_all().unwrap() * 0.5).unwrap().backward().unwrap();
-        let (norm, weights) = adam.step(&grads, 0.1, 1.0).unwrap();
+        let scalars = Tensor::new(adam.next_scalars(0.1).as_slice(), w.device()).unwrap();
+        let (norm, weights) = adam.step(&grads, &scalars, 1.0).unwrap();
+        let norm = norm.to_scalar::<f64>().unwrap();
         assert!((norm - 5.0).abs() < 1e-6, "{norm}");
         // Adam's first step moves every coordinate by lr (the clipped gradient's sign)
         let after = w.as_tensor().to_vec1::<f32>().unwrap();
         assert!((after[0] - 2.9).abs() < 1e-5 && (after[1] - 3.9).abs() < 1e-5, "{after:?}");
-        ema.update(0, &weights).unwrap();
+        ema.update(&weights, &Tensor::new(&ema.factors(0), w.device()).unwrap()).unwrap();
         ema.store(&adam).unwrap();
         // d = min(0.5, 1/10) at step 0: w̄ = 0.1·(3, 4) + 0.9·(2.9, 3.9)
         let avg = w.as_tensor().to_vec1::<f32>().unwrap();
@@ -583,8 +811,10 @@ mod tests {
             max_seconds: None,
         };
         let (mut seen, mut points) = (Vec::new(), Vec::new());
-        let losses = |_: usize| -> candle_core::Result<StepLosses<1>> {
-            let loss = (&w - 3.0)?.sqr()?.sum_all()?;
+        // the step's input: the target 3
+        let target = |_: usize| Tensor::new(&[3f32], &candle_core::Device::Cpu);
+        let losses = |t: &Tensor| -> candle_core::Result<StepLosses<1>> {
+            let loss = w.broadcast_sub(t)?.sqr()?.sum_all()?;
             Ok(StepLosses { loss: loss.clone(), logged: [loss] })
         };
         let mut record = |l: &StepLosses<1>| seen.push(l.loss.to_scalar::<f32>().unwrap() as f64);
@@ -593,14 +823,16 @@ mod tests {
             &[],
             &opt,
             Instant::now(),
-            |k| {
-                let l = losses(k)?;
+            target,
+            |t| {
+                let l = losses(t)?;
                 record(&l);
                 Ok::<_, candle_core::Error>(l)
             },
             |p| points.push(p),
         )
         .unwrap();
+        assert!(!end.captured);
         assert_eq!(end.steps_done, 5);
         assert_eq!(points.iter().map(|p| p.step).collect::<Vec<_>>(), [2, 4, 5]);
         let mean = |a: &[f64]| a.iter().sum::<f64>() / a.len() as f64;
@@ -611,7 +843,8 @@ mod tests {
         // a spent time budget stops the loop after its first step
         let started = Instant::now() - std::time::Duration::from_secs(10);
         let end =
-            optimize(&varmap, &[], &Optimization { max_seconds: Some(1.0), ..opt }, started, losses, |_| ()).unwrap();
+            optimize(&varmap, &[], &Optimization { max_seconds: Some(1.0), ..opt }, started, target, losses, |_| ())
+                .unwrap();
         assert_eq!(end.steps_done, 1);
     }
 

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use candle_core::{Device, Tensor};
 use wamachine_core::SplitDit;
 use wamachine_fastwam::StepInput;
-use wamachine_sim::clip_training::LossPoint;
+use wamachine_sim::clip_training::{LossPoint, StepDraw};
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::fastwam::train::Trainable;
 use wamachine_sim::fastwam::{profile_toml, train, FastWamFile, FastWamModel, FastWamSpec, TrainConfig};
@@ -110,7 +110,8 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
     let s = &cfg.sizes;
     let (batch, eps_video, eps_action) = random_batch(&cfg, d);
     let (sv, sa) = ([0.3, 0.8], [0.6, 0.1]);
-    let merged = t.losses(&batch, &sv, &sa, &eps_video, &eps_action).unwrap();
+    let draw = StepDraw::from_parts(batch.clone(), &sv, &sa, eps_video.clone(), eps_action.clone()).unwrap();
+    let merged = t.losses(&draw).unwrap();
 
     let m = &t.model;
     let scalar = |x: Tensor| x.to_scalar::<f32>().unwrap() as f64;
@@ -151,8 +152,9 @@ fn backprop_matches_finite_differences() {
         v.set(&(Tensor::randn(0f32, scale, v.dims(), d).unwrap() + base).unwrap()).unwrap();
     }
     let (batch, eps_video, eps_action) = random_batch(&cfg, d);
+    let draw = StepDraw::from_parts(batch, &[0.3, 0.8], &[0.6, 0.2], eps_video, eps_action).unwrap();
     let loss = || {
-        let l = t.losses(&batch, &[0.3, 0.8], &[0.6, 0.2], &eps_video, &eps_action).unwrap();
+        let l = t.losses(&draw).unwrap();
         (l.video + l.action).unwrap()
     };
     // the O(1) loss the tolerance of the check is set for

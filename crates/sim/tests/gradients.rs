@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use wamachine_policy::dct::{DctCodec, LatentStats};
 use wamachine_sim::demo::{demonstrate, DemoConfig};
-use wamachine_sim::tiny::train::{batch, training_target, Trainable};
+use wamachine_sim::tiny::train::{batch, training_target, StepBatch, Trainable};
 use wamachine_sim::tiny::TinySpec;
 use wamachine_sim::{EpisodeSpec, Expert, Split, TaskConfig, CONTEXT_DIM, CONTEXT_TOKENS};
 
@@ -52,7 +52,8 @@ fn backprop_matches_finite_differences() {
     let sigma = [5.0, 30.0];
     let eps: Vec<f32> = (0..x0.elem_count()).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
     let eps = Tensor::from_vec(eps, x0.dims(), &dev).unwrap();
-    let loss = || model.losses(&x0, &text, &sigma, &eps).unwrap().0.mean_all().unwrap();
+    let batch = StepBatch::new(x0, text, &sigma, eps).unwrap();
+    let loss = || model.losses(&batch).unwrap().0.mean_all().unwrap();
     let checked = common::check_gradients(&vars, loss);
     // every parameter tensor of the DiT: 17 per block and the non-block ones
     assert!(checked > 2 * 17);

@@ -13,7 +13,7 @@ use wamachine_core::SplitDit;
 use wamachine_motus::{Motus, MotusInput, VlmFeatures};
 use wamachine_policy::dct::{DctImageCode, LatentStats};
 use wamachine_policy::{Image, MotusAdapter, MotusDct, Policy, RawObservation};
-use wamachine_sim::clip_training::LossPoint;
+use wamachine_sim::clip_training::{LossPoint, StepDraw};
 use wamachine_sim::clips::ClipBatch;
 use wamachine_sim::motus::train::{batch_features, Trainable, POS_EMBEDDING};
 use wamachine_sim::motus::{profile_toml, train, MotusFile, MotusModel, MotusSpec, TrainConfig};
@@ -136,7 +136,8 @@ fn the_training_pass_is_the_inference_forward_per_sample() {
     let vlm = spec.latent_vlm(&task, &Device::Cpu).unwrap();
     let features = batch_features(&vlm, &batch).unwrap();
     let (sv, sa) = ([0.3, 0.9], [0.6, 0.05]);
-    let merged = t.losses(&batch, &features, &sv, &sa, &eps_video, &eps_action).unwrap();
+    let draw = StepDraw::from_parts(batch.clone(), &sv, &sa, eps_video.clone(), eps_action.clone()).unwrap();
+    let merged = t.losses(&draw, &features).unwrap();
 
     let m = &t.model;
     let scalar = |x: Tensor| x.to_scalar::<f32>().unwrap() as f64;
@@ -172,8 +173,9 @@ fn backprop_matches_finite_differences() {
     let t = randomized(&spec, 5);
     let (batch, eps_video, eps_action) = random_batch(&spec, &task);
     let features = batch_features(&spec.latent_vlm(&task, &Device::Cpu).unwrap(), &batch).unwrap();
+    let draw = StepDraw::from_parts(batch, &[0.3, 0.8], &[0.6, 0.2], eps_video, eps_action).unwrap();
     let loss = || {
-        let l = t.losses(&batch, &features, &[0.3, 0.8], &[0.6, 0.2], &eps_video, &eps_action).unwrap();
+        let l = t.losses(&draw, &features).unwrap();
         (l.video + l.action).unwrap()
     };
     // the O(1) loss the tolerance of the check is set for
@@ -240,7 +242,8 @@ fn bad_input_is_refused_with_a_clear_error() {
     let features = batch_features(&spec.latent_vlm(&task, &Device::Cpu).unwrap(), &batch).unwrap();
     let short = ClipBatch { actions: batch.actions.narrow(1, 0, 8).unwrap(), ..batch };
     let eps_short = eps_action.narrow(1, 0, 8).unwrap();
-    let err = t.losses(&short, &features, &[0.5, 0.5], &[0.5, 0.5], &eps_video, &eps_short).err().unwrap().to_string();
+    let draw = StepDraw::from_parts(short, &[0.5, 0.5], &[0.5, 0.5], eps_video, eps_short).unwrap();
+    let err = t.losses(&draw, &features).err().unwrap().to_string();
     assert!(err.contains("action latent is [2, 8, 2]"), "{err}");
 
     // folders: a missing or malformed config.json is named

@@ -19,6 +19,7 @@ pub mod fused;
 pub mod linear;
 #[cfg(feature = "cuda")]
 pub mod lt_gemm;
+pub mod memo;
 pub mod norm;
 pub mod patch;
 pub mod rope;
@@ -33,6 +34,7 @@ pub use attention::{
     KvCache,
 };
 pub use linear::{linear, linear_act, Combined, Linear};
+pub use memo::Memo;
 pub use norm::{layer_norm, LayerNorm, RmsNorm};
 pub use patch::{patchify, unpatchify, Patch};
 pub use rope::{RopeAxis, RopeFreqs, RopePairing, RopeTable};

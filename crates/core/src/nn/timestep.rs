@@ -1,9 +1,8 @@
 //! Sinusoidal timestep features `[cos(t·ω_0..h), sin(t·ω_0..h)]` (cosines first).
 
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
-
 use candle_core::{DType, Device, Result, Tensor};
+
+use crate::nn::Memo;
 
 /// `[cos(t·ω_i) | sin(t·ω_i)]` with `ω_i = base^(−i/half)`, i = 0..half, for every element of `t`
 /// (output shape `t.shape() + [2·half]`, f32).
@@ -36,12 +35,12 @@ pub fn sinusoid(t: &Tensor, freqs: &Tensor) -> Result<Tensor> {
 /// kernels. Holds at most [`TimeRows::KEPT`] vectors (then starts over); clones share the store.
 #[derive(Clone, Debug)]
 pub struct TimeRows<V> {
-    rows: Arc<Mutex<HashMap<Vec<u64>, V>>>,
+    rows: Memo<Vec<u64>, V>,
 }
 
-impl<V> Default for TimeRows<V> {
+impl<V: Clone> Default for TimeRows<V> {
     fn default() -> Self {
-        Self { rows: Arc::default() }
+        Self { rows: Memo::new(Self::KEPT) }
     }
 }
 
@@ -51,17 +50,7 @@ impl<V: Clone> TimeRows<V> {
 
     /// The kept value of `ts` (compared bit for bit), or `compute()` kept for the next call.
     pub fn get_or_compute(&self, ts: &[f64], compute: impl FnOnce() -> Result<V>) -> Result<V> {
-        let key: Vec<u64> = ts.iter().map(|t| t.to_bits()).collect();
-        let mut rows = self.rows.lock().map_err(|_| candle_core::Error::Msg("time rows: poisoned".into()))?;
-        if let Some(v) = rows.get(&key) {
-            return Ok(v.clone());
-        }
-        let v = compute()?;
-        if rows.len() >= Self::KEPT {
-            rows.clear();
-        }
-        rows.insert(key, v.clone());
-        Ok(v)
+        self.rows.get_or_build(ts.iter().map(|t| t.to_bits()).collect(), compute)
     }
 }
 

@@ -26,7 +26,7 @@ use wamachine_core::checkpoint::{build_strict, Checkpoint, CheckpointError, KeyM
 use wamachine_core::dit::check_layer_range;
 #[cfg(feature = "cuda")]
 use wamachine_core::graphs::{fresh, GraphInput};
-use wamachine_core::nn::{unpatchify, KvCache, RmsNorm, RopeAxis, RopeFreqs, RopePairing, RopeTable};
+use wamachine_core::nn::{unpatchify, KvCache, Memo, RmsNorm, RopeAxis, RopeFreqs, RopePairing, RopeTable};
 use wamachine_core::{Hidden, SplitDit, Stream};
 
 pub use t_embedder::TimeEmbedding;
@@ -161,6 +161,8 @@ pub struct CosmosDit {
     blocks: Vec<Block>,
     adaln: AdaLnTable,
     final_layer: FinalLayer,
+    /// The RoPE tables of the patch grids seen so far.
+    ropes: Memo<(usize, usize, usize), RopeTable>,
     cfg: Config,
     dtype: DType,
     device: Device,
@@ -183,6 +185,7 @@ impl CosmosDit {
             blocks,
             adaln: AdaLnTable::new(cfg, vb.pp("blocks"))?,
             final_layer: FinalLayer::new(cfg, vb.pp("final_layer"))?,
+            ropes: Memo::new(16),
             cfg: cfg.clone(),
             dtype,
             device: vb.device().clone(),
@@ -266,16 +269,18 @@ impl CosmosDit {
     }
 
     /// 3-D RoPE angles of a patch grid (spec §3.1 step 5): `[t-freqs | h-freqs | w-freqs]` per
-    /// token, tokens t-major; rotate-half pairing.
+    /// token, tokens t-major; rotate-half pairing. Built once per grid.
     pub fn rope_table(&self, grid: (usize, usize, usize)) -> Result<RopeTable> {
-        let s = self.cfg.rope_split();
-        let axes = [
-            RopeAxis { pairs: s.dim_t / 2, theta: s.theta_t },
-            RopeAxis { pairs: s.dim_h / 2, theta: s.theta_h },
-            RopeAxis { pairs: s.dim_w / 2, theta: s.theta_w },
-        ];
-        let freqs = RopeFreqs::F32 { round_exponents_to_bf16: self.cfg.rope_buffers == RopeBuffers::Bf16 };
-        RopeTable::grid_3d(axes, grid, freqs, RopePairing::Halves, &self.device)
+        self.ropes.get_or_build(grid, || {
+            let s = self.cfg.rope_split();
+            let axes = [
+                RopeAxis { pairs: s.dim_t / 2, theta: s.theta_t },
+                RopeAxis { pairs: s.dim_h / 2, theta: s.theta_h },
+                RopeAxis { pairs: s.dim_w / 2, theta: s.theta_w },
+            ];
+            let freqs = RopeFreqs::F32 { round_exponents_to_bf16: self.cfg.rope_buffers == RopeBuffers::Bf16 };
+            RopeTable::grid_3d(axes, grid, freqs, RopePairing::Halves, &self.device)
+        })
     }
 
     /// The time embedding of per-frame timesteps `[B, T]` (spec §3.1 step 4).

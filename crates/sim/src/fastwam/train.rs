@@ -27,8 +27,8 @@ use wamachine_core::nn::KvCache;
 use wamachine_core::SplitDit;
 use wamachine_fastwam::{Config, FastWam, PrefillCache, StepInput};
 
-use crate::clip_training::{noised, LossPoint, Losses, RunReport, StepDraw};
-use crate::clips::{ClipBatch, Demonstrations};
+use crate::clip_training::{noised, timesteps, LossPoint, Losses, RunReport, StepDraw};
+use crate::clips::Demonstrations;
 use crate::config::TaskConfig;
 use crate::fastwam::spec::FastWamSpec;
 use crate::tiny::train::TrainError;
@@ -127,18 +127,13 @@ impl Trainable {
         Ok(Self { varmap, model })
     }
 
-    /// The flow-matching losses (module docs) of `batch` at the per-sample `sigma_video` and
-    /// `sigma_action`, noise `eps_video` like the video (its frame 0 unused) and `eps_action`
-    /// like the actions. The noisy video's step and the clean video's prefill run as one video
-    /// pass over the batch `[noisy ; clean]` (per-sample time rows: t = 0 for every clean token).
-    pub fn losses(
-        &self,
-        batch: &ClipBatch,
-        sigma_video: &[f64],
-        sigma_action: &[f64],
-        eps_video: &Tensor,
-        eps_action: &Tensor,
-    ) -> candle_core::Result<Losses> {
+    /// The flow-matching losses (module docs) of a step's draw: its batch at the per-sample
+    /// `sigma_video` and `sigma_action`, noise `eps_video` like the video (its frame 0 unused)
+    /// and `eps_action` like the actions. The noisy video's step and the clean video's prefill
+    /// run as one video pass over the batch `[noisy ; clean]` (per-sample time rows: t = 0 for
+    /// every clean token).
+    pub fn losses(&self, draw: &StepDraw) -> candle_core::Result<Losses> {
+        let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } = draw;
         let x0 = &batch.video;
         let (b, _, t, h, w) = x0.dims5()?;
         let (video_dit, action_dit) = (self.model.video(), self.model.action());
@@ -147,7 +142,7 @@ impl Trainable {
         let noisy = noised(x0, eps_video, sigma_video)?;
         let noisy = Tensor::cat(&[&x0.narrow(2, 0, 1)?, &noisy.narrow(2, 1, t - 1)?], 2)?;
         let cond = self.model.video_condition(&Tensor::cat(&[&context, &context], 0)?, (t, h, w))?;
-        let ts: Vec<f64> = sigma_video.iter().map(|s| 1000.0 * s).chain(std::iter::repeat_n(0.0, b)).collect();
+        let ts = Tensor::cat(&[&timesteps(sigma_video)?, &sigma_video.zeros_like()?], 0)?;
         let step = video_dit.step_per_sample(&ts, &cond)?;
         let (hidden, _) = video_dit.embed(&StepInput { latent: Tensor::cat(&[&noisy, x0], 0)?, t: 0.0 }, &cond)?;
         let (hidden, kv) = video_dit.blocks_with_kv(hidden, 0..video_dit.num_layers(), &step, &cond)?;
@@ -161,8 +156,7 @@ impl Trainable {
         let action_cond = self.model.action_condition(&context, PrefillCache::new(prefill))?;
         let a0 = &batch.actions;
         let noisy = noised(a0, eps_action, sigma_action)?;
-        let ts: Vec<f64> = sigma_action.iter().map(|s| 1000.0 * s).collect();
-        let step = action_dit.step_per_sample(&ts)?;
+        let step = action_dit.step_per_sample(&timesteps(sigma_action)?)?;
         let (hidden, _) = action_dit.embed(&StepInput { latent: noisy, t: 0.0 }, &action_cond)?;
         let hidden = action_dit.blocks(hidden, 0..action_dit.num_layers(), &step, &action_cond)?;
         let v = action_dit.output(hidden, &step, &action_cond)?;
@@ -196,11 +190,9 @@ pub fn train(
         &[],
         &tc.optimization(),
         started,
-        |_| {
-            let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } =
-                StepDraw::new(&mut rng, &demos, tc.batch, |rng| tc.sigma(rng.random()), device)?;
-            let Losses { video, action } =
-                model.losses(&batch, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
+        |_| Ok::<_, TrainError>(StepDraw::new(&mut rng, &demos, tc.batch, |rng| tc.sigma(rng.random()), device)?),
+        |draw| {
+            let Losses { video, action } = model.losses(draw)?;
             let loss = (&video + (&action * tc.action_weight)?)?;
             Ok::<_, TrainError>(StepLosses { loss, logged: [video, action] })
         },

@@ -40,7 +40,7 @@ use wamachine_core::SplitDit;
 use wamachine_motus::{Config, Motus, MotusInput, VlmFeatures};
 use wamachine_policy::LatentVlm;
 
-use crate::clip_training::{noised, LossPoint, Losses, RunReport, StepDraw};
+use crate::clip_training::{noised, timesteps, LossPoint, Losses, RunReport, StepDraw};
 use crate::clips::{ClipBatch, Demonstrations};
 use crate::config::TaskConfig;
 use crate::motus::spec::MotusSpec;
@@ -180,18 +180,12 @@ impl Trainable {
         Ok(Self { varmap, model })
     }
 
-    /// The joint flow-matching losses (module docs) of `batch` with und features `vlm`, at the
-    /// per-sample `sigma_video` and `sigma_action`, noise `eps_video` like the video (its
-    /// frame 0 unused) and `eps_action` like the actions: one network call over the batch.
-    pub fn losses(
-        &self,
-        batch: &ClipBatch,
-        vlm: &VlmFeatures,
-        sigma_video: &[f64],
-        sigma_action: &[f64],
-        eps_video: &Tensor,
-        eps_action: &Tensor,
-    ) -> candle_core::Result<Losses> {
+    /// The joint flow-matching losses (module docs) of a step's draw with und features `vlm`:
+    /// its batch at the per-sample `sigma_video` and `sigma_action`, noise `eps_video` like the
+    /// video (its frame 0 unused) and `eps_action` like the actions; one network call over the
+    /// batch.
+    pub fn losses(&self, draw: &StepDraw, vlm: &VlmFeatures) -> candle_core::Result<Losses> {
+        let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } = draw;
         let (x0, a0) = (&batch.video, &batch.actions);
         let t = x0.dim(2)?;
         // x_σ with the clean observation latent as frame 0 (teacher forcing)
@@ -202,8 +196,7 @@ impl Trainable {
         let text = Arc::new(self.model.text_context(&batch.text)?);
         let cond = self.model.condition(vlm, text, &batch.proprio, &c0, t)?;
         let (h, _) = self.model.embed(&MotusInput { video, action, t_video: 0.0, t_action: 0.0 }, &cond)?;
-        let scaled = |sigma: &[f64]| sigma.iter().map(|s| 1000.0 * s).collect::<Vec<_>>();
-        let step = self.model.step_per_sample(&scaled(sigma_video), &scaled(sigma_action))?;
+        let step = self.model.step_per_sample(&timesteps(sigma_video)?, &timesteps(sigma_action)?)?;
         let h = self.model.blocks(h, 0..self.model.num_layers(), &step, &cond)?;
         let out = self.model.output(h, &step, &cond)?;
         // frame 0 of prediction and target zeroed: its entries count as zeros in the mean
@@ -248,12 +241,10 @@ pub fn train(
         &[POS_EMBEDDING],
         &tc.optimization(),
         started,
-        |_| {
-            let StepDraw { batch, sigma_video, sigma_action, eps_video, eps_action } =
-                StepDraw::new(&mut rng, &demos, tc.batch, sigma, device)?;
-            let features = batch_features(&vlm, &batch)?;
-            let Losses { video, action } =
-                model.losses(&batch, &features, &sigma_video, &sigma_action, &eps_video, &eps_action)?;
+        |_| Ok::<_, TrainError>(StepDraw::new(&mut rng, &demos, tc.batch, sigma, device)?),
+        |draw| {
+            let features = batch_features(&vlm, &draw.batch)?;
+            let Losses { video, action } = model.losses(draw, &features)?;
             let loss = ((&video * tc.video_weight)? + (&action * tc.action_weight)?)?;
             Ok::<_, TrainError>(StepLosses { loss, logged: [video, action] })
         },

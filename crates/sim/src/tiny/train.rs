@@ -123,6 +123,10 @@ pub struct TrainReport {
     /// Where it trained (`cpu`, `cuda:0`); stages 1–3 predate the field and ran on the CPU.
     #[serde(default = "cpu_device")]
     pub device: String,
+    /// Whether the steps after the first replayed one captured CUDA graph (false in the
+    /// stages that predate the field).
+    #[serde(default)]
+    pub captured_step: bool,
 }
 
 fn cpu_device() -> String {
@@ -211,34 +215,63 @@ impl Trainable {
         self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
     }
 
-    /// The per-sample losses `[B]` (velocity MSE over the generated frames) and the squared
-    /// error of the read-out action chunk `[B]`, for clean latents `x0` `[B, C, T, H, W]`, text `[B, M, Dc]`,
-    /// σ per sample and noise `eps` like `x0`.
-    pub fn losses(
-        &self,
-        x0: &Tensor,
-        text: &Tensor,
-        sigma: &[f64],
-        eps: &Tensor,
-    ) -> candle_core::Result<(Tensor, Tensor)> {
-        let (b, _, _, _, _) = x0.dims5()?;
-        let device = x0.device();
-        let s32: Vec<f32> = sigma.iter().map(|&s| s as f32).collect();
-        let sig = Tensor::from_vec(s32.clone(), (b, 1, 1, 1, 1), device)?;
-        let x_sigma = (x0 + eps.broadcast_mul(&sig)?)?;
+    /// The per-sample losses `[B]` (the denoising MSE over the generated frames, weighted by
+    /// `((1 + σ)/σ)²`) and the squared error of the read-out action chunk `[B]` of a step's batch.
+    pub fn losses(&self, batch: &StepBatch) -> candle_core::Result<(Tensor, Tensor)> {
+        let StepBatch { x0, text, sigma, weight, eps } = batch;
+        let b = sigma.elem_count();
+        let x_sigma = (x0 + eps.broadcast_mul(&sigma.reshape((b, 1, 1, 1, 1))?)?)?;
         let cond = self.denoiser.prepare(text, x0, None)?;
-        let noisy = NoisyLatent { x: x_sigma, sigma: Tensor::from_vec(s32, b, device)? };
+        let noisy = NoisyLatent { x: x_sigma, sigma: sigma.clone() };
         let pred = self.denoiser.forward(&noisy, &cond)?;
         let l = &self.cfg.layout;
         let first = l.conditioning_frames;
         let generated = l.latent_frames - first;
         let err = (&pred - x0)?.narrow(2, first, generated)?.sqr()?;
         let per_sample = err.flatten_from(1)?.mean(1)?;
-        let weight: Vec<f32> = sigma.iter().map(|&s| ((1.0 + s) / s).powi(2) as f32).collect();
-        let loss = (per_sample * Tensor::from_vec(weight, b, device)?)?;
+        let loss = (per_sample * weight)?;
         // The action chunk as the policy reads it (tile average) vs the demonstrated one.
         let action = (l.read_actions(&pred.detach())? - l.read_actions(x0)?)?.sqr()?.flatten_from(1)?.mean(1)?;
         Ok((loss, action))
+    }
+}
+
+/// One training step's batch on the device: the clean latents `x0 [B, C, T, H, W]`, the text
+/// `[B, M, Dc]`, σ per sample `[B]` with its loss weight `((1 + σ)/σ)²` `[B]` (both computed in
+/// f64, rounded to f32), and the noise `eps` like `x0`. A captured step reads it from buffers.
+pub struct StepBatch {
+    pub x0: Tensor,
+    pub text: Tensor,
+    pub sigma: Tensor,
+    pub weight: Tensor,
+    pub eps: Tensor,
+}
+
+impl StepBatch {
+    pub fn new(x0: Tensor, text: Tensor, sigma: &[f64], eps: Tensor) -> candle_core::Result<Self> {
+        let device = x0.device();
+        let s32: Vec<f32> = sigma.iter().map(|&s| s as f32).collect();
+        let weight: Vec<f32> = sigma.iter().map(|&s| ((1.0 + s) / s).powi(2) as f32).collect();
+        let (sigma, weight) = (Tensor::new(s32.as_slice(), device)?, Tensor::new(weight.as_slice(), device)?);
+        Ok(Self { x0, text, sigma, weight, eps })
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl wamachine_core::graphs::GraphInput for StepBatch {
+    fn tensors(&self) -> Vec<&Tensor> {
+        vec![&self.x0, &self.text, &self.sigma, &self.weight, &self.eps]
+    }
+
+    fn deep_copy(&self) -> candle_core::Result<Self> {
+        use wamachine_core::graphs::fresh;
+        Ok(Self {
+            x0: fresh(&self.x0)?,
+            text: fresh(&self.text)?,
+            sigma: fresh(&self.sigma)?,
+            weight: fresh(&self.weight)?,
+            eps: fresh(&self.eps)?,
+        })
     }
 }
 
@@ -380,7 +413,10 @@ pub fn train(
                 let x0 = Tensor::from_vec(b.x0, shape, device)?;
                 let text = Tensor::from_vec(b.text, (tc.batch, CONTEXT_TOKENS, CONTEXT_DIM), device)?;
                 let eps = Tensor::from_vec(b.eps, shape, device)?;
-                let (losses, action) = model.losses(&x0, &text, &b.sigma, &eps)?;
+                Ok::<_, TrainError>(StepBatch::new(x0, text, &b.sigma, eps)?)
+            },
+            |batch| {
+                let (losses, action) = model.losses(batch)?;
                 let loss = losses.mean_all()?;
                 Ok::<_, TrainError>(StepLosses { loss: loss.clone(), logged: [loss, action.mean_all()?] })
             },
@@ -405,6 +441,7 @@ pub fn train(
         seconds: started.elapsed().as_secs_f64(),
         threads: candle_core::utils::get_num_threads(),
         device: wamachine_core::device::name(device),
+        captured_step: end.captured,
     };
     Ok((model, report))
 }

@@ -98,17 +98,21 @@ impl TimeEmbedding {
     /// The conditioning of the timesteps `ts` (0..1000 scale), one row each; kept per `ts`
     /// unless the weights are trainable (then every call sees their current values).
     pub fn forward(&self, ts: &[f64]) -> Result<TimeCond> {
-        let compute = || {
-            let t = Tensor::new(ts, self.time_projection.device())?;
-            let sin = timestep_sinusoid(&t, self.freq_dim / 2, 10000.0, DType::F64)?;
-            let e = self.time_embedding.forward(&sin)?;
-            let m = self.time_projection.forward(&e.silu()?)?.to_dtype(DType::F32)?.reshape((ts.len(), 6, self.dim))?;
-            Ok(TimeCond { e: e.to_dtype(DType::F32)?, m })
-        };
+        let compute = || self.forward_tensor(&Tensor::new(ts, self.time_projection.device())?);
         if self.time_projection.is_trainable() {
             return compute();
         }
         self.rows.get_or_compute(ts, compute)
+    }
+
+    /// The conditioning of the timesteps `t [B]` (f64, 0..1000 scale) already on the device
+    /// (a training step's per-sample draws), never kept.
+    pub fn forward_tensor(&self, t: &Tensor) -> Result<TimeCond> {
+        let sin = timestep_sinusoid(&t.to_dtype(DType::F64)?, self.freq_dim / 2, 10000.0, DType::F64)?;
+        let e = self.time_embedding.forward(&sin)?;
+        let m =
+            self.time_projection.forward(&e.silu()?)?.to_dtype(DType::F32)?.reshape((t.elem_count(), 6, self.dim))?;
+        Ok(TimeCond { e: e.to_dtype(DType::F32)?, m })
     }
 }
 
