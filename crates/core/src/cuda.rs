@@ -293,7 +293,9 @@ impl GraphStep {
             }
             last
         };
-        Self::capture_warmed(device, &last, step)
+        let outputs = Self::output_buffers(&last)?;
+        drop(last);
+        Self::capture_into(device, outputs, step)
     }
 
     /// Captures one call of `step`, which has already run eagerly with the small-upload cache
@@ -303,12 +305,20 @@ impl GraphStep {
         like: &[Tensor],
         step: impl FnOnce() -> Result<Vec<Tensor>>,
     ) -> Result<Self> {
+        Self::capture_into(device, Self::output_buffers(like)?, step)
+    }
+
+    /// Buffers for the results `like`, in each result's memory order: the copies into them are
+    /// dense passes, which upload no layout parameters (the warm-up never ran them, so a strided
+    /// copy would miss candle's parameter cache during capture).
+    fn output_buffers(like: &[Tensor]) -> Result<Vec<Tensor>> {
+        like.iter().map(crate::layout::zeros_in_order).collect()
+    }
+
+    /// Captures one call of `step` whose results are copied into `outputs`.
+    fn capture_into(device: &Device, outputs: Vec<Tensor>, step: impl FnOnce() -> Result<Vec<Tensor>>) -> Result<Self> {
         let dev = cuda_device(device)?;
         let _cache = param_cache(device)?;
-        // in each result's memory order: the copies into them are dense passes, which upload no
-        // layout parameters (the warm-up never ran them, so a strided copy would miss candle's
-        // parameter cache during capture)
-        let outputs = like.iter().map(crate::layout::zeros_in_order).collect::<Result<Vec<_>>>()?;
         device.synchronize()?;
         let stream = dev.cuda_stream();
         stream.begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL).map_err(err)?;

@@ -425,7 +425,8 @@ pub fn optimize<I: StepInputs, const N: usize, E: From<candle_core::Error> + std
         let lr = lr_at(opt.lr, opt.min_lr, opt.warmup, opt.steps, step);
         let x = inputs(step)?;
         let scalars = update.next_scalars(lr, step);
-        let scalars = Tensor::from_vec(scalars.clone(), scalars.len(), &device)?;
+        let n = scalars.len();
+        let scalars = Tensor::from_vec(scalars, n, &device)?;
         let mut laps = Laps::new(profile.is_some());
         let logged = runner.step(&device, &mut update, &mut losses, &x, &scalars, &mut laps)?;
         for (sum, x) in sums.iter_mut().zip(&logged) {
